@@ -1,0 +1,267 @@
+"""Per-frame tactile proxies of one calibrated vision-based tactile sensor.
+
+Pipeline (each step OpenCV, on uint8 images):
+
+1. ``|d|``: ``cv2.absdiff(frame, baseline)`` summed over the B, G, R channels (L1 colour difference,
+   saturated at 255), so opposite shifts of the coloured LED shading add up instead of cancelling
+   as they would in a grey-level difference.
+2. Contact mask: ``|d| > contact_threshold`` (from calibration), opened with a small square kernel to
+   drop isolated noise pixels. Below ``min_contact_area`` the frame counts as no contact and every
+   proxy is 0.
+3. ``fn``, the dimensionless normal-contact proxy F_n (weighted contact intensity)::
+
+       F_n = 100 * mean over ALL pixels of (mask * |d|) / 255
+
+   i.e. the contact region's colour difference as a percentage of a full-scale difference over the
+   whole image. It is resolution independent (a mean, not a sum) and exactly 0 without contact.
+   The whole |d| of contact pixels counts (not only its excess over the threshold): the dead zone
+   at light touch is then only the pixels still below the threshold, which keeps F_n close to
+   proportional to the contact load from the first touch on.
+   Scale: with the synthetic renderer's defaults (``controller.sim.tactile_render``) and its
+   default patch, F_n = (10 +- 1) x normal force in newtons over 0.05-0.6 N (tested to +-25 %), so
+   onset 1.5 ~ 0.15 N, the teacher band 2.41 +- 0.7 ~ 0.17-0.31 N and protection ~4.5 ~ 0.45 N,
+   below the cup's 0.5 N visible-deformation load. Above ~0.6 N the renderer's brightest contact
+   pixels saturate |d| and F_n grows sub-linearly (about 6.4 at 1 N). On the real sensor F_n is on
+   the sensor's own, uncalibrated scale.
+4. ``contact_area``: fraction of the image in the mask.
+5. ``cop_x, cop_y``: the |d|-weighted (F_n-weighted) centroid of the mask (``cv2.moments``),
+   normalized to -1..1 with 0 at the image centre, +x right, +y down.
+6. Shear: dense optical flow from the baseline grey image to the current grey image (DIS by default,
+   Farneback as the reference), mean flow vector inside the mask. Both images are high-passed
+   first (grey minus its Gaussian blur, ``flow_highpass_sigma_px``): contact shading otherwise reads
+   as several pixels of false motion, while the fine gel texture the flow must track survives.
+   DIS runs with the ULTRAFAST preset at finest scale 1 (half resolution): on rendered frames
+   FAST/ULTRAFAST at their preset scale 2 under-read shear by up to ~50 % (patch-boundary blur at
+   quarter resolution), scale 1 reads 91-101 % of it with a few degrees of direction error, for
+   ~0.6 ms of flow per sensor and default contact on a 2-core CPU.
+   The flow is computed only on the mask's bounding box grown by ``flow_margin_px`` (at least
+   ``_MIN_FLOW_SIDE_PX`` per side; the grey crop is filtered with enough context to equal the
+   full-frame filter): the mean inside the mask then matches the full-frame flow to a few hundredths
+   of a pixel (tested) at a fraction of the cost.
+7. ``shear_change_px`` = |shear_t - shear_{t-1}| between consecutive frames that are both in
+   contact (0 at contact onset and without contact: there is no earlier in-contact shear to compare
+   with); ``slip`` when it exceeds ``slip_threshold_px``.
+
+``TactileProcessor`` keeps the previous shear, so it is not thread-safe: use one per sensor/thread.
+OpenCV calls release the GIL, so two processors in two threads run in parallel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from controller.config_loader import validate_tree
+from controller.tactile.config import DisPreset, FlowMethod, TactileConfig
+from controller.types import Frame, SideMetrics
+
+if TYPE_CHECKING:
+    from controller.tactile.calibration import SensorCalibration
+
+FN_SCALE = 100.0
+"""F_n = FN_SCALE * mean(mask * |d|) / 255: a percentage of a full-scale difference."""
+
+_CHANNEL_SUM = np.ones((1, 3), dtype=np.float32)  # |d| = |dB| + |dG| + |dR|, saturated at 255
+_MIN_FLOW_SIDE_PX = 32  # DIS needs a few patches per side and at least two pyramid levels
+_HIGHPASS_GAIN = 4.0
+
+_DIS_PRESETS = {
+    DisPreset.ULTRAFAST: cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    DisPreset.FAST: cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    DisPreset.MEDIUM: cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class ContactRegion:
+    """Contact mask of one frame: the mask, its bounding box and its |d| moments."""
+
+    mask: np.ndarray  # HxW uint8, 255 in contact
+    box: tuple[int, int, int, int]  # x, y, width, height (cv2.boundingRect)
+    pixels: int
+    weight_sum: float  # sum of |d| over the mask
+    centroid_px: tuple[float, float]  # |d|-weighted centroid (x, y), pixels
+
+
+def color_difference(image: np.ndarray, baseline: np.ndarray) -> np.ndarray:
+    """``|d|`` per pixel: sum over B, G, R of the absolute differences (HxW uint8, saturated)."""
+    return cv2.transform(cv2.absdiff(image, baseline), _CHANNEL_SUM)
+
+
+def frame_problem(frame: Frame | None, shape: tuple[int, ...]) -> str | None:
+    """Why ``frame`` cannot be processed against a baseline of ``shape``, or None if it can."""
+    if frame is None:
+        return "no frame"
+    image = frame.image
+    if not isinstance(image, np.ndarray):
+        return f"frame image is {type(image).__name__}, not a numpy array"
+    if image.dtype != np.uint8:
+        return f"frame image dtype is {image.dtype}, expected uint8"
+    if image.shape != shape:
+        return f"frame image shape is {image.shape}, expected {shape}"
+    return None
+
+
+class TactileProcessor:
+    """Turns frames of one calibrated sensor into ``SideMetrics`` (see the module docstring)."""
+
+    def __init__(self, calibration: SensorCalibration, config: TactileConfig) -> None:
+        validate_tree(config)
+        self.calibration = calibration
+        self.config = config
+        self._baseline = np.ascontiguousarray(calibration.baseline)
+        self._baseline_gray = np.ascontiguousarray(calibration.baseline_gray)
+        self._shape = tuple(calibration.image_shape)
+        height, width = self._shape[:2]
+        self._pixels = height * width
+        self._threshold = float(calibration.contact_threshold)
+        self._min_pixels = max(1, math.ceil(config.min_contact_area * self._pixels))
+        size = config.morph_kernel_px
+        self._kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (size, size)) if size > 1 else None
+        self._flow_method = FlowMethod(config.flow)
+        self._dis = None
+        if self._flow_method is FlowMethod.DIS:
+            self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[DisPreset(config.dis_preset)])
+            if config.dis_finest_scale >= 0:
+                self._dis.setFinestScale(config.dis_finest_scale)
+        self.slip_threshold_px = max(config.slip_min_change_px,
+                                     config.slip_noise_factor * calibration.noise.shear_change_px.p99)
+        sigma = config.flow_highpass_sigma_px
+        self._highpass_radius = math.ceil(3.0 * sigma) if sigma > 0.0 else 0
+        self._baseline_flow = self._flow_input(self._baseline_gray)
+        self._prev_shear: tuple[float, float] | None = None
+
+    @property
+    def sensor(self) -> str:
+        return self.calibration.sensor
+
+    def reset(self) -> None:
+        """Forget the previous shear (e.g. after a stream restart)."""
+        self._prev_shear = None
+
+    def process(self, frame: Frame | None) -> SideMetrics:
+        """Proxies of ``frame``; an unusable frame gives ``SideMetrics.failed`` (never raises)."""
+        problem = frame_problem(frame, self._shape)
+        if problem is not None:
+            seq = frame.seq if frame is not None else -1
+            t_s = frame.t_host_s if frame is not None else float("nan")
+            return SideMetrics.failed(f"{self.sensor}: {problem}", seq, t_s)
+        assert frame is not None
+        try:
+            return self._measure(np.ascontiguousarray(frame.image), frame)
+        except cv2.error as exc:  # e.g. an exotic memory layout OpenCV refuses
+            return SideMetrics.failed(f"{self.sensor}: OpenCV failed on the frame: {exc}", frame.seq,
+                                      frame.t_host_s)
+
+    def _measure(self, image: np.ndarray, frame: Frame) -> SideMetrics:
+        region = self.contact_region(image)
+        if region is None:
+            self._prev_shear = None
+            return SideMetrics(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, frame.seq, frame.t_host_s)
+        height, width = self._shape[:2]
+        fn = FN_SCALE * region.weight_sum / (255.0 * self._pixels)
+        cx_px, cy_px = region.centroid_px
+        cop_x = (cx_px + 0.5) * 2.0 / width - 1.0
+        cop_y = (cy_px + 0.5) * 2.0 / height - 1.0
+        shear_x, shear_y = self.shear_in(image, region.mask, region.box)
+        if self._prev_shear is None:
+            change = 0.0
+        else:
+            change = math.hypot(shear_x - self._prev_shear[0], shear_y - self._prev_shear[1])
+        self._prev_shear = (shear_x, shear_y)
+        return SideMetrics(fn, region.pixels / self._pixels, cop_x, cop_y, shear_x, shear_y, change,
+                           change > self.slip_threshold_px, frame.seq, frame.t_host_s)
+
+    def difference(self, image: np.ndarray) -> np.ndarray:
+        """Per-pixel intensity difference ``|d|`` (HxW uint8) of ``image`` against the baseline."""
+        return color_difference(image, self._baseline)
+
+    def contact_region(self, image: np.ndarray) -> ContactRegion | None:
+        """Contact mask and |d| moments of ``image``, or None below the minimum contact area."""
+        diff = self.difference(image)
+        _, mask = cv2.threshold(diff, self._threshold, 255, cv2.THRESH_BINARY)
+        if self._kernel is not None:
+            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
+        pixels = cv2.countNonZero(mask)
+        if pixels < self._min_pixels:
+            return None
+        x, y, w, h = cv2.boundingRect(mask)
+        sub_mask = mask[y:y + h, x:x + w]
+        sub_diff = diff[y:y + h, x:x + w]
+        moments = cv2.moments(cv2.bitwise_and(sub_diff, sub_diff, mask=sub_mask))
+        m00 = moments["m00"]
+        centroid = (x + moments["m10"] / m00, y + moments["m01"] / m00)
+        return ContactRegion(mask, (x, y, w, h), pixels, m00, centroid)
+
+    def shear_in(self, image: np.ndarray, mask: np.ndarray,
+                 box: tuple[int, int, int, int] | None = None) -> tuple[float, float]:
+        """Mean flow (x, y) px from the baseline to ``image`` inside ``mask`` (255 = inside).
+
+        ``box`` (x, y, w, h) bounds the mask; with ``flow_roi`` the flow is computed on it grown by the
+        margin, otherwise on the full frame.
+        """
+        height, width = self._shape[:2]
+        if box is None:
+            box = cv2.boundingRect(mask)
+        if self.config.flow_roi:
+            x0, y0, x1, y1 = self._flow_window(box, width, height)
+        else:
+            x0, y0, x1, y1 = 0, 0, width, height
+        # The current crop is filtered with the filter's reach of context around it, so it equals
+        # the same window of the full-frame filtered image (as the precomputed baseline is).
+        pad = self._highpass_radius
+        px0, py0 = max(0, x0 - pad), max(0, y0 - pad)
+        px1, py1 = min(width, x1 + pad), min(height, y1 + pad)
+        padded = self._flow_input(cv2.cvtColor(image[py0:py1, px0:px1], cv2.COLOR_BGR2GRAY))
+        current = np.ascontiguousarray(padded[y0 - py0:y1 - py0, x0 - px0:x1 - px0])
+        previous = np.ascontiguousarray(self._baseline_flow[y0:y1, x0:x1])
+        flow = self._flow(previous, current)
+        mean_x, mean_y, _, _ = cv2.mean(flow, mask=mask[y0:y1, x0:x1])
+        return float(mean_x), float(mean_y)
+
+    def _flow_input(self, gray: np.ndarray) -> np.ndarray:
+        """High-pass ``gray`` (texture only, amplified x4 around 128) unless disabled.
+
+        Contact shading changes the low spatial frequencies of the image strongly; left in, it reads
+        as motion (up to several pixels of false shear on rendered frames). The gel texture is fine
+        grained, so subtracting a Gaussian blur keeps what the flow should track.
+        """
+        if self._highpass_radius == 0:
+            return gray
+        size = 2 * self._highpass_radius + 1
+        blurred = cv2.GaussianBlur(gray, (size, size), self.config.flow_highpass_sigma_px)
+        return cv2.addWeighted(gray, _HIGHPASS_GAIN, blurred, -_HIGHPASS_GAIN, 128.0)
+
+    def _flow_window(self, box: tuple[int, int, int, int], width: int,
+                     height: int) -> tuple[int, int, int, int]:
+        x, y, w, h = box
+        margin = self.config.flow_margin_px
+        x0, y0, x1, y1 = x - margin, y - margin, x + w + margin, y + h + margin
+        # Grow small windows symmetrically to the minimum side, then shift them inside the image.
+        x0, x1 = _grow(x0, x1, min(_MIN_FLOW_SIDE_PX, width), width)
+        y0, y1 = _grow(y0, y1, min(_MIN_FLOW_SIDE_PX, height), height)
+        return x0, y0, x1, y1
+
+    def _flow(self, previous: np.ndarray, current: np.ndarray) -> np.ndarray:
+        if self._dis is not None:
+            return self._dis.calc(previous, current, None)
+        fb = self.config.farneback
+        return cv2.calcOpticalFlowFarneback(previous, current, None, fb.pyr_scale, fb.levels, fb.winsize,
+                                            fb.iterations, fb.poly_n, fb.poly_sigma, 0)
+
+
+def _grow(lo: int, hi: int, minimum: int, limit: int) -> tuple[int, int]:
+    """Interval [lo, hi) grown to at least ``minimum`` and clipped into [0, limit)."""
+    if hi - lo < minimum:
+        extra = minimum - (hi - lo)
+        lo -= extra // 2
+        hi = lo + minimum
+    if lo < 0:
+        hi, lo = hi - lo, 0
+    if hi > limit:
+        lo, hi = max(0, lo - (hi - limit)), limit
+    return lo, hi

@@ -1,0 +1,244 @@
+"""Per-frame tactile proxies on rendered gel frames: F_n scale, CoP, shear, slip, failures."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from controller.sim.tactile_render import ContactState, GelRenderer, RendererConfig
+from controller.tactile import (
+    FlowMethod,
+    SensorCalibration,
+    TactileConfig,
+    TactileProcessor,
+    calibrate,
+)
+from controller.types import Frame, NoiseStats, SensorNoise, SideMetrics
+
+CONFIG = TactileConfig()
+
+
+class Sensor:
+    """A rendered sensor: frames with increasing seq and a 25 Hz timestamp."""
+
+    def __init__(self, seed: int = 11, renderer_config: RendererConfig | None = None) -> None:
+        self.renderer = GelRenderer(renderer_config, seed=seed)
+        self.seq = 0
+
+    def frame(self, state: ContactState) -> Frame:
+        self.seq += 1
+        return Frame(self.renderer.render(state), self.seq, self.seq * 0.04)
+
+    def calibration_frames(self, count: int = CONFIG.calibration_frames) -> list[Frame]:
+        return [self.frame(ContactState.no_contact()) for _ in range(count)]
+
+
+@pytest.fixture(scope="module")
+def sensor_and_calibration() -> tuple[Sensor, SensorCalibration]:
+    sensor = Sensor()
+    return sensor, calibrate(sensor.calibration_frames(), CONFIG, "left")
+
+
+@pytest.fixture
+def sensor(sensor_and_calibration: tuple[Sensor, SensorCalibration]) -> Sensor:
+    return sensor_and_calibration[0]
+
+
+@pytest.fixture
+def calibration(sensor_and_calibration: tuple[Sensor, SensorCalibration]) -> SensorCalibration:
+    return sensor_and_calibration[1]
+
+
+@pytest.fixture
+def processor(calibration: SensorCalibration) -> Iterator[TactileProcessor]:
+    yield TactileProcessor(calibration, CONFIG)
+
+
+def _angle_error_deg(x: float, y: float, ref_x: float, ref_y: float) -> float:
+    error = math.degrees(math.atan2(y, x) - math.atan2(ref_y, ref_x))
+    return abs((error + 180.0) % 360.0 - 180.0)
+
+
+@pytest.mark.parametrize("force_n", [0.05, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6])
+def test_fn_is_about_ten_times_the_normal_force(sensor: Sensor, processor: TactileProcessor,
+                                                force_n: float) -> None:
+    metrics = processor.process(sensor.frame(ContactState(normal_force_n=force_n)))
+    assert metrics.valid
+    assert 7.5 * force_n <= metrics.fn <= 12.5 * force_n
+
+
+def test_reflex_thresholds_map_to_the_intended_forces(sensor: Sensor, processor: TactileProcessor) -> None:
+    fn = {f: processor.process(sensor.frame(ContactState(normal_force_n=f))).fn
+          for f in (0.1, 0.17, 0.2, 0.31, 0.45, 0.5)}
+    assert fn[0.1] < 1.5 < fn[0.2]  # onset ~0.15 N
+    assert fn[0.17] == pytest.approx(2.41 - 0.7, rel=0.25)  # teacher band, lower edge
+    assert fn[0.31] == pytest.approx(2.41 + 0.7, rel=0.25)  # teacher band, upper edge
+    assert fn[0.45] == pytest.approx(4.5, rel=0.25)  # protection
+    assert fn[0.5] > fn[0.45]  # still rising at the cup's visible-deformation load
+
+
+def test_fn_is_monotone_in_force(sensor: Sensor, processor: TactileProcessor) -> None:
+    forces = [0.05 * k for k in range(1, 21)]  # 0.05 .. 1.0 N
+    fns = [processor.process(sensor.frame(ContactState(normal_force_n=f))).fn for f in forces]
+    assert all(b > a for a, b in itertools.pairwise(fns)), fns
+
+
+def test_no_contact_gives_zero_proxies_and_no_slip(sensor: Sensor, processor: TactileProcessor) -> None:
+    for _ in range(20):
+        metrics = processor.process(sensor.frame(ContactState.no_contact()))
+        assert metrics.valid
+        assert metrics.fn == 0.0
+        assert metrics.contact_area == 0.0
+        assert (metrics.cop_x, metrics.cop_y) == (0.0, 0.0)
+        assert not metrics.slip
+
+
+def test_metrics_carry_the_frame_seq_and_time(sensor: Sensor, processor: TactileProcessor) -> None:
+    frame = sensor.frame(ContactState(normal_force_n=0.2))
+    metrics = processor.process(frame)
+    assert (metrics.seq, metrics.t_s) == (frame.seq, frame.t_host_s)
+
+
+def test_contact_area_matches_the_patch(sensor: Sensor, processor: TactileProcessor) -> None:
+    state = ContactState(normal_force_n=0.3, rx=0.3, ry=0.4)
+    metrics = processor.process(sensor.frame(state))
+    assert metrics.contact_area == pytest.approx(math.pi * 0.3 * 0.4 / 4.0, rel=0.2)
+
+
+@pytest.mark.parametrize(("cx", "cy"), [(0.5, 0.0), (-0.5, 0.0), (0.0, 0.45), (0.4, -0.4), (-0.3, 0.5)])
+def test_centre_of_pressure_follows_the_patch_centre(sensor: Sensor, processor: TactileProcessor,
+                                                     cx: float, cy: float) -> None:
+    metrics = processor.process(sensor.frame(ContactState(normal_force_n=0.3, cx=cx, cy=cy, rx=0.2,
+                                                          ry=0.25)))
+    assert metrics.cop_x == pytest.approx(cx, abs=0.08)
+    assert metrics.cop_y == pytest.approx(cy, abs=0.08)
+    if cx:
+        assert math.copysign(1.0, metrics.cop_x) == math.copysign(1.0, cx)
+
+
+@pytest.mark.parametrize(("sx", "sy"), [(2.0, -1.0), (-1.5, 0.5), (0.0, 3.0), (1.0, 1.0)])
+def test_shear_direction_and_size_are_recovered(sensor: Sensor, processor: TactileProcessor,
+                                                sx: float, sy: float) -> None:
+    metrics = processor.process(sensor.frame(ContactState(normal_force_n=0.3, shear_x_px=sx, shear_y_px=sy)))
+    assert _angle_error_deg(metrics.shear_x_px, metrics.shear_y_px, sx, sy) < 10.0
+    assert metrics.shear_mag_px == pytest.approx(math.hypot(sx, sy), rel=0.3)
+
+
+def test_pressing_without_shear_reads_almost_no_shear(sensor: Sensor, processor: TactileProcessor) -> None:
+    for force in (0.1, 0.3, 0.6):
+        metrics = processor.process(sensor.frame(ContactState(normal_force_n=force)))
+        assert metrics.shear_mag_px < 0.2
+
+
+def test_slip_on_a_sudden_shear_change_not_on_a_steady_shear(sensor: Sensor,
+                                                             processor: TactileProcessor) -> None:
+    steady = ContactState(normal_force_n=0.3, shear_x_px=1.0, shear_y_px=-0.5)
+    onset = processor.process(sensor.frame(steady))
+    assert onset.shear_change_px == 0.0  # first contact frame: nothing to compare with
+    for _ in range(10):
+        metrics = processor.process(sensor.frame(steady))
+        assert not metrics.slip
+        assert metrics.shear_change_px < processor.slip_threshold_px
+    jumped = processor.process(sensor.frame(dataclasses.replace(steady, shear_x_px=3.0, shear_y_px=-1.5)))
+    assert jumped.slip
+    assert jumped.shear_change_px == pytest.approx(math.hypot(2.0, 1.0), rel=0.35)
+    after = processor.process(sensor.frame(dataclasses.replace(steady, shear_x_px=3.0, shear_y_px=-1.5)))
+    assert not after.slip
+
+
+def test_slowly_growing_shear_is_not_slip(sensor: Sensor, processor: TactileProcessor) -> None:
+    for k in range(12):  # 0.1 px per frame (2.5 px/s at 25 Hz): a load building up, not a slip
+        metrics = processor.process(sensor.frame(ContactState(normal_force_n=0.3, shear_x_px=0.1 * k)))
+        assert not metrics.slip
+
+
+def test_slip_threshold_comes_from_the_calibrated_noise(calibration: SensorCalibration) -> None:
+    assert TactileProcessor(calibration, CONFIG).slip_threshold_px == pytest.approx(
+        max(CONFIG.slip_min_change_px, CONFIG.slip_noise_factor * calibration.noise.shear_change_px.p99))
+    noisy = dataclasses.replace(calibration.noise, shear_change_px=NoiseStats(0.1, 0.05, 0.25))
+    noisy_calibration = dataclasses.replace(calibration, noise=noisy)
+    assert TactileProcessor(noisy_calibration, CONFIG).slip_threshold_px == pytest.approx(
+        CONFIG.slip_noise_factor * 0.25)
+    quiet = dataclasses.replace(calibration.noise, shear_change_px=NoiseStats(0.0, 0.0, 0.01))
+    assert TactileProcessor(dataclasses.replace(calibration, noise=quiet), CONFIG).slip_threshold_px == \
+        CONFIG.slip_min_change_px
+
+
+@pytest.mark.parametrize(("frame", "reason"), [
+    (None, "no frame"),
+    (Frame(np.zeros((240, 320, 3), dtype=np.uint16), 5, 1.0), "dtype"),
+    (Frame(np.zeros((120, 160, 3), dtype=np.uint8), 5, 1.0), "shape"),
+    (Frame(np.zeros((240, 320), dtype=np.uint8), 5, 1.0), "shape"),
+])
+def test_bad_frames_give_failed_metrics(processor: TactileProcessor, frame: Frame | None,
+                                        reason: str) -> None:
+    metrics = processor.process(frame)
+    assert isinstance(metrics, SideMetrics)
+    assert not metrics.valid
+    assert reason in (metrics.error or "")
+    assert "left" in (metrics.error or "")
+    if frame is not None:
+        assert metrics.seq == frame.seq
+
+
+def test_a_non_contiguous_frame_view_is_processed(sensor: Sensor, processor: TactileProcessor) -> None:
+    frame = sensor.frame(ContactState(normal_force_n=0.3, cx=0.5, rx=0.2, ry=0.25))
+    wide = np.zeros((240, 640, 3), dtype=np.uint8)
+    wide[:, ::2] = frame.image
+    strided = Frame(wide[:, ::2], frame.seq, frame.t_host_s)  # a column-strided view of the image
+    assert not strided.image.flags.c_contiguous
+    metrics = processor.process(strided)
+    assert metrics.valid
+    assert metrics.cop_x == pytest.approx(0.5, abs=0.08)
+
+
+def test_a_failed_frame_does_not_break_the_shear_history(sensor: Sensor, processor: TactileProcessor) -> None:
+    state = ContactState(normal_force_n=0.3, shear_x_px=1.0)
+    processor.process(sensor.frame(state))
+    assert not processor.process(None).valid
+    metrics = processor.process(sensor.frame(state))
+    assert metrics.shear_change_px < 0.2
+    assert not metrics.slip
+
+
+def test_flow_window_matches_full_frame_flow(sensor: Sensor, calibration: SensorCalibration) -> None:
+    windowed = TactileProcessor(calibration, CONFIG)
+    full = TactileProcessor(calibration, dataclasses.replace(CONFIG, flow_roi=False))
+    for state in (ContactState(normal_force_n=0.3, shear_x_px=2.0, shear_y_px=-1.0),
+                  ContactState(normal_force_n=0.4, cx=0.6, cy=-0.5, rx=0.15, ry=0.2, shear_x_px=-1.0),
+                  ContactState(normal_force_n=0.2, cx=-0.8, cy=0.7, rx=0.3, ry=0.3, shear_y_px=1.5)):
+        frame = sensor.frame(state)
+        a, b = windowed.process(frame), full.process(frame)
+        assert math.hypot(a.shear_x_px - b.shear_x_px, a.shear_y_px - b.shear_y_px) < 0.1
+        assert a.fn == b.fn
+
+
+def test_farneback_variant_recovers_shear_too(sensor: Sensor, calibration: SensorCalibration) -> None:
+    processor = TactileProcessor(calibration, dataclasses.replace(CONFIG, flow=FlowMethod.FARNEBACK))
+    state = ContactState(normal_force_n=0.3, shear_x_px=2.0, shear_y_px=-1.0)
+    metrics = processor.process(sensor.frame(state))
+    assert _angle_error_deg(metrics.shear_x_px, metrics.shear_y_px, 2.0, -1.0) < 10.0
+    assert metrics.shear_mag_px == pytest.approx(math.hypot(2.0, 1.0), rel=0.3)
+
+
+def test_fn_is_resolution_independent() -> None:
+    values = []
+    for height, width in ((240, 320), (480, 640)):
+        sensor = Sensor(seed=21, renderer_config=RendererConfig(height=height, width=width))
+        processor = TactileProcessor(calibrate(sensor.calibration_frames(), CONFIG, "right"), CONFIG)
+        values.append(processor.process(sensor.frame(ContactState(normal_force_n=0.3))).fn)
+    assert values[1] == pytest.approx(values[0], rel=0.1)
+
+
+def test_processor_rejects_an_invalid_config(calibration: SensorCalibration) -> None:
+    with pytest.raises(ValueError, match="slip_noise_factor"):
+        TactileProcessor(calibration, dataclasses.replace(CONFIG, slip_noise_factor=0.0))
+
+
+def test_noise_stats_type_is_kept(calibration: SensorCalibration) -> None:
+    assert isinstance(calibration.noise, SensorNoise)
