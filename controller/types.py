@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
 
-class Side(str, Enum):
+class Side(StrEnum):
     LEFT = "left"
     RIGHT = "right"
 
@@ -123,7 +123,7 @@ class GripperCommand:
     effort_nm: float
 
 
-class ControlMode(str, Enum):
+class ControlMode(StrEnum):
     MANUAL = "manual"
     REFLEX = "reflex"
 
