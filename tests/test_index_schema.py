@@ -70,7 +70,7 @@ def test_every_pooled_connection_has_wal_foreign_keys_and_busy_timeout(db: Index
 
 def test_models_match_the_head_migration(db: IndexDB) -> None:
     with db.engine.connect() as conn:
-        assert current_revision(conn) == head_revision() == "0002"
+        assert current_revision(conn) == head_revision() == "0003"
         context = MigrationContext.configure(conn, opts={"compare_type": True})
         assert compare_metadata(context, Base.metadata) == []
         inspector = inspect(conn)
@@ -170,7 +170,7 @@ def upgrade_keeps_labels(url: str) -> None:
 
     with open_index(url) as db, db.session() as s:  # opening runs upgrade head
         with db.engine.connect() as conn:
-            assert current_revision(conn) == "0002"
+            assert current_revision(conn) == head_revision()
         rows = s.execute(select(Label.episode_id, Label.label).order_by(Label.episode_id)).all()
         assert [tuple(r) for r in rows] == [(10, "stable"), (11, "loose"), (12, "drop")]
         episode = s.get(Episode, 11)

@@ -4,6 +4,8 @@
 datasets on disk; ``storage.index.repo`` holds the label and job operations.
 """
 
+# adjudication: registers the 0003 tables (adjudications, locks, selections) on Base.metadata.
+from storage.index import adjudication as adjudication
 from storage.index.db import IndexDatabaseError, IndexDB, default_url
 from storage.index.reindex import DatasetInfo, EpisodeRecord, EpisodeSource, index_episode, reindex
 from storage.index.schema import NotAnIndexError, SchemaTooNewError, open_index
