@@ -18,7 +18,12 @@ from typing import Any, TextIO
 
 PROG = "reflex-station"
 
-SUBCOMMAND_MODULES: tuple[str, ...] = ()
+SUBCOMMAND_MODULES: tuple[str, ...] = (
+    "controller.collect",
+    "server.serve",
+    "storage.fsck",
+    "storage.index.reindex",
+)
 """Dotted names of modules with a ``register(subparsers)`` function, added after the built-ins."""
 
 Registrar = Callable[[Any], None]  # receives argparse's subparsers action

@@ -23,7 +23,7 @@ import shutil
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -446,6 +446,23 @@ class DatasetWriter:
                 ep.flushed = ep.length
             return FrameResult(True, index)
 
+    def wait_for_room(self, timeout_s: float, poll_s: float = 0.002) -> bool:
+        """Block until every encoder can take a frame (True) or ``timeout_s`` passes (False).
+
+        For producers that run faster than real time (headless simulation, curation): they may wait
+        for the encoders. The real-time loop and camera threads never call this; they use
+        ``add_frame`` alone and see refusals counted.
+        """
+        deadline = self._clock() + timeout_s
+        while True:
+            with self._lock:
+                ep = self._episode
+                if ep is None or all(enc.has_room() for enc in ep.encoders.values()):
+                    return True
+            if self._clock() >= deadline:
+                return False
+            time.sleep(poll_s)
+
     def recording_status(self) -> RecordingStatus:
         with self._lock:
             ep = self._episode
@@ -467,17 +484,23 @@ class DatasetWriter:
             ep.finished = results
         return ep.finished
 
-    def save_episode(self) -> EpisodeReport:
+    def save_episode(self, extra_metadata: Mapping[str, Any] | None = None) -> EpisodeReport:
         """Stop recording and make the episode durable; returns its report.
 
-        On ``StorageError`` (e.g. disk full) nothing saved is touched and the episode stays pending:
-        free space and call ``save_episode`` again, or ``discard_episode``.
+        ``extra_metadata`` is merged into the episode metadata's ``extra`` (facts known only at the
+        end, such as the simulator's suggested outcome). On ``StorageError`` (e.g. disk full) nothing
+        saved is touched and the episode stays pending: free space and call ``save_episode`` again, or
+        ``discard_episode``.
         """
         t0 = self._clock()
         with self._lock:
             ep = self._episode
             if ep is None:
                 raise NotRecordingError("no episode to save")
+            if extra_metadata:
+                merged = replace(ep.metadata, extra={**ep.metadata.extra, **extra_metadata})
+                merged.to_json()  # refuses non-JSON values before anything is stopped
+                ep.metadata = merged
             ep.stopping = True
         results = self._stop(ep)
         errors = {k: r.error for k, r in results.items() if r.error}

@@ -348,6 +348,13 @@ class ReaderSource:
             )
 
 
+def data_dir_of(root: Path) -> Path:
+    """The station data directory a dataset belongs to: ``DATA/datasets/NAME`` → ``DATA`` (the layout
+    of ``serve`` and ``collect``), otherwise the dataset's parent directory."""
+    parent = Path(root).resolve().parent
+    return parent.parent if parent.name == "datasets" else parent
+
+
 def reader_source(root: Path) -> EpisodeSource:
     """The default source: the project's storage reader over ``root``."""
     info = read_dataset_info(root)  # a clear "not a dataset" before the reader is involved
@@ -359,17 +366,35 @@ def reader_source(root: Path) -> EpisodeSource:
 # ------------------------------------------------------------------------------------------------ CLI
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="reflex-station reindex",
-        description="Rebuild the episode index rows of a dataset from the dataset on disk, keeping labels.",
-    )
+_DESCRIPTION = "Rebuild the episode index rows of a dataset from the dataset on disk, keeping labels."
+
+
+def _arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset", type=Path, help="dataset root directory (LeRobot v3.0)")
     parser.add_argument(
         "--db", metavar="URL", default=None,
-        help=f"index database URL (default: ${DB_URL_ENV}, else sqlite:///<dataset's parent>/index.sqlite)",
+        help=f"index database URL (default: ${DB_URL_ENV}, else sqlite:///DATA/index.sqlite for a dataset "
+        "at DATA/datasets/NAME, else <dataset's parent>/index.sqlite)",
     )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="reflex-station reindex", description=_DESCRIPTION)
+    _arguments(parser)
     return parser
+
+
+def register(subparsers: Any) -> None:
+    """``reflex-station reindex`` (see ``server.cli``)."""
+    parser = subparsers.add_parser("reindex", help="rebuild a dataset's index rows from disk, keeping labels",
+                                   description=_DESCRIPTION)
+    _arguments(parser)
+
+    def handler(args: argparse.Namespace) -> int:
+        argv = [str(args.dataset)] + (["--db", args.db] if args.db else [])
+        return main(argv)
+
+    parser.set_defaults(handler=handler)
 
 
 def main(
@@ -388,7 +413,7 @@ def main(
     except SystemExit as exc:  # argparse already printed the usage error
         return int(exc.code or 0)
     root: Path = args.dataset
-    url = args.db or os.environ.get(DB_URL_ENV) or default_url(root.resolve().parent)
+    url = args.db or os.environ.get(DB_URL_ENV) or default_url(data_dir_of(root))
     try:
         source = source_factory(root)
         source.info()
