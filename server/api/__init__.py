@@ -1,0 +1,1 @@
+"""REST routers of the station server (mounted under ``/api`` by ``server.app``)."""

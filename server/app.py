@@ -1,0 +1,118 @@
+"""FastAPI application factory: REST under ``/api``, WebSockets under ``/ws``, the console at ``/``.
+
+``create_app(settings)`` builds the app; its lifespan starts the ``StationRuntime``, the telemetry
+pump and the stream encoders, and stops them in reverse order (the runtime's ``stop`` saves or
+discards the open episode, opens the gripper and closes the devices). Errors map to 4xx with the
+reason: a request that does not fit the station's state is 409, a malformed one 422 (pydantic) or
+400, an unknown resource 404.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
+
+from controller.config_loader import ConfigError
+from controller.hardware.interfaces import DeviceError
+from server.api.labeling import LabelingConfig
+from server.auth import USERS_FILE, AuthError, AuthPolicy, UserStore
+from server.runtime import STREAM_NAMES, RuntimeConfig, RuntimeConflict, StationRuntime
+from server.streams import CameraStreams, StreamConfig
+
+log = logging.getLogger("reflex_station.server")
+WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+
+
+@dataclass(frozen=True, slots=True)
+class ServerSettings:
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    auth_required: bool = False
+    streams: StreamConfig = field(default_factory=StreamConfig)
+    labeling: LabelingConfig = field(default_factory=LabelingConfig)
+
+
+def _conflict(_req: Request, exc: Exception) -> JSONResponse:
+    return JSONResponse({"detail": str(exc)}, status_code=409)
+
+
+def _bad_request(_req: Request, exc: Exception) -> JSONResponse:
+    return JSONResponse({"detail": str(exc)}, status_code=400)
+
+
+def create_app(
+    settings: ServerSettings | None = None,
+    runtime_factory: Callable[[RuntimeConfig], StationRuntime] = StationRuntime,
+) -> FastAPI:
+    settings = settings or ServerSettings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        from server.ws import TelemetryPump
+
+        runtime = runtime_factory(settings.runtime)
+        runtime.start()
+        pump = TelemetryPump(runtime)
+        streams = CameraStreams(STREAM_NAMES, runtime.latest_frame, settings.streams)
+        app.state.runtime, app.state.telemetry, app.state.streams = runtime, pump, streams
+        pump.start()
+        streams.start()
+        try:
+            yield
+        finally:
+            streams.stop()
+            pump.stop()
+            runtime.stop()
+
+    app = FastAPI(
+        title="Reflex Station",
+        version="0.1.0",
+        lifespan=lifespan,
+        description="Operator console API: session, gripper, recording, episodes, simulated scene.",
+    )
+    data_dir = Path(settings.runtime.data_dir)
+    app.state.auth = AuthPolicy(settings.auth_required, UserStore(data_dir / USERS_FILE))
+    app.state.settings = settings
+    for exc_type in (RuntimeConflict, DeviceError):
+        app.add_exception_handler(exc_type, _conflict)
+    for exc_type in (ValueError, ConfigError, AuthError):
+        app.add_exception_handler(exc_type, _bad_request)
+    _storage_handlers(app)
+
+    from server.api import admin, episodes, labeling, station
+    from server.api import streams as stream_api
+    from server.ws import router as ws_router
+
+    for module in (station, episodes, stream_api, labeling, admin):
+        app.include_router(module.router, prefix="/api")
+    labeling.install(app, settings)
+    app.include_router(ws_router)
+
+    if (WEB_DIR / "static").is_dir():
+        app.mount("/static", StaticFiles(directory=WEB_DIR / "static"), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def root() -> RedirectResponse:
+        return RedirectResponse("/console")
+
+    @app.get("/console", include_in_schema=False)
+    def console() -> FileResponse:
+        return FileResponse(WEB_DIR / "console.html", headers={"Cache-Control": "no-cache"})
+
+    return app
+
+
+def _storage_handlers(app: FastAPI) -> None:
+    # Dataset state problems (an episode already open, nothing to save, disk full) are conflicts
+    # with the dataset's state, not server failures.
+    try:
+        from storage.errors import DatasetError
+    except ImportError:  # storage is optional for a bare API
+        return
+    app.add_exception_handler(DatasetError, _conflict)

@@ -1,0 +1,130 @@
+"""``reflex-station serve`` (the station server) and ``reflex-station users`` (tokens and roles)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from server.cli import EXIT_OK, fail
+
+DEFAULT_DATA_DIR = "station-data"
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from controller.config_loader import ConfigError
+    from server.auth import USERS_FILE, UserStore, check_bind
+
+    problem = check_bind(args.host, args.auth)
+    if problem:
+        return fail("serve", problem)
+    data_dir = Path(args.data_dir)
+    if args.auth:
+        try:
+            users = UserStore(data_dir / USERS_FILE).list()
+        except ValueError as exc:
+            return fail("serve", str(exc))
+        if not users:
+            return fail(
+                "serve",
+                f"--auth is on but {data_dir / USERS_FILE} has no users; create one with "
+                f"`reflex-station users add NAME --role operator --data-dir {data_dir}`",
+            )
+    try:
+        settings = _settings(args)
+    except (ConfigError, OSError, ValueError) as exc:
+        return fail("serve", str(exc))
+
+    import uvicorn
+
+    from server.app import create_app
+
+    app = create_app(settings)
+    print(
+        f"Reflex Station console: http://{args.host}:{args.port}/console  (data: {data_dir.resolve()}, "
+        f"auth {'on' if args.auth else 'off: loopback local operator'})",
+        flush=True,
+    )
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, ws="websockets-sansio")
+    return EXIT_OK
+
+
+def _settings(args: argparse.Namespace) -> Any:
+    from server.app import ServerSettings
+    from server.runtime import OnStop, RuntimeConfig
+
+    station_kwargs: dict[str, Any] = {}
+    if args.config:
+        from controller.station_config import load_station_config
+
+        station_kwargs["station"] = load_station_config(args.config)
+    runtime = RuntimeConfig(data_dir=Path(args.data_dir), on_stop=OnStop(args.on_stop), **station_kwargs)
+    return ServerSettings(runtime=runtime, auth_required=args.auth)
+
+
+def _users(args: argparse.Namespace) -> int:
+    from server.auth import USERS_FILE, AuthError, UserStore
+
+    store = UserStore(Path(args.data_dir) / USERS_FILE)
+    try:
+        if args.users_command == "add":
+            token = store.add(args.name, args.role)
+            print(f"created {args.role} {args.name!r}; token (shown once, store it safely):")
+            print(token)
+        elif args.users_command == "remove":
+            store.remove(args.name)
+            print(f"removed {args.name!r}")
+        else:
+            for name, role in store.list():
+                print(f"{name}\t{role.value}")
+    except AuthError as exc:
+        return fail("users", str(exc))
+    return EXIT_OK
+
+
+def register(subparsers: Any) -> None:
+    serve = subparsers.add_parser(
+        "serve",
+        help="run the station server and operator console (simulated station by default)",
+        description="Start the station runtime (devices, 25 Hz reflex loop, recorder) and the web console. "
+        "Binds 127.0.0.1 by default; any other address requires --auth.",
+    )
+    serve.add_argument("--config", help="station TOML (devices, limits, simulation); default: all simulated")
+    serve.add_argument(
+        "--data-dir", default=DEFAULT_DATA_DIR, help="datasets, index and users (default: %(default)s)"
+    )
+    serve.add_argument("--host", default="127.0.0.1", help="address to listen on (default: %(default)s)")
+    serve.add_argument("--port", type=int, default=8000, help="HTTP port (default: %(default)s)")
+    serve.add_argument(
+        "--auth",
+        action="store_true",
+        help="require a token on every request (mandatory on a non-loopback --host)",
+    )
+    serve.add_argument(
+        "--on-stop",
+        choices=("save", "discard"),
+        default="save",
+        help="what to do with an episode still recording at shutdown (default: %(default)s)",
+    )
+    serve.add_argument(
+        "--log-level", default="warning", choices=("critical", "error", "warning", "info", "debug")
+    )
+    serve.set_defaults(handler=_serve)
+
+    users = subparsers.add_parser(
+        "users",
+        help="manage console users and their tokens",
+        description="Users and roles (operator, annotator, admin) in DATA_DIR/users.json.",
+    )
+    users.add_argument("--data-dir", default=DEFAULT_DATA_DIR, help="(default: %(default)s)")
+    sub = users.add_subparsers(dest="users_command", metavar="ACTION", required=True)
+    add = sub.add_parser("add", help="create a user and print its token once")
+    add.add_argument("name")
+    add.add_argument("--role", required=True, choices=("operator", "annotator", "admin"))
+    add.add_argument("--data-dir", default=argparse.SUPPRESS, help="(may also be given here)")
+    rm = sub.add_parser("remove", help="delete a user (its token stops working)")
+    rm.add_argument("name")
+    rm.add_argument("--data-dir", default=argparse.SUPPRESS)
+    ls = sub.add_parser("list", help="list users and roles")
+    ls.add_argument("--data-dir", default=argparse.SUPPRESS)
+    users.set_defaults(handler=_users)

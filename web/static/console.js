@@ -1,0 +1,334 @@
+// Reflex Station operator console: plain JavaScript, no build step, no external libraries.
+// Telemetry arrives on /ws/telemetry (one JSON sample per 25 Hz control tick); all camera views
+// arrive as JPEG frames on one /ws/video socket. Plots are redrawn once per animation frame.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const token = new URLSearchParams(location.search).get("token") || localStorage.getItem("reflexToken") || "";
+if (token) localStorage.setItem("reflexToken", token);
+const wsBase = (location.protocol === "https:" ? "wss://" : "ws://") + location.host;
+const tokenQuery = token ? "token=" + encodeURIComponent(token) : "";
+
+const HISTORY_S = 10;           // F_n plot window
+const state = {
+  samples: [],                  // {t, l, r, m, slip}
+  thresholds: null,
+  latest: null,
+  slipCount: 0,
+  latencies: [],
+  video: {},                    // stream -> {frames, t0, latencyMs}
+  session: null,
+};
+
+function toast(msg, err) {
+  const el = $("toast");
+  el.textContent = msg;
+  el.className = "show" + (err ? " err" : "");
+  clearTimeout(toast.timer);
+  toast.timer = setTimeout(() => { el.className = ""; }, err ? 4000 : 1500);
+}
+
+async function api(method, path, body) {
+  const headers = { "Content-Type": "application/json" };
+  if (token) headers["Authorization"] = "Bearer " + token;
+  const res = await fetch("/api" + path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  let data = null;
+  try { data = await res.json(); } catch (e) { data = null; }
+  if (!res.ok) {
+    let reason = data && data.detail;
+    if (Array.isArray(reason)) reason = reason.map((d) => (d.loc || []).join(".") + ": " + d.msg).join("; ");
+    toast(`${method} ${path}: ${res.status} ${reason || res.statusText}`, true);
+    throw new Error(reason || res.statusText);
+  }
+  if (data && data.session) applySession(data.session);
+  return data;
+}
+
+// --- telemetry ---------------------------------------------------------------------------------
+
+function connectTelemetry() {
+  const ws = new WebSocket(wsBase + "/ws/telemetry" + (tokenQuery ? "?" + tokenQuery : ""));
+  ws.onopen = () => { $("conn").textContent = "live"; $("conn").className = "badge ok"; };
+  ws.onclose = () => {
+    $("conn").textContent = "offline"; $("conn").className = "badge bad";
+    setTimeout(connectTelemetry, 1000);
+  };
+  ws.onmessage = (ev) => onTelemetry(JSON.parse(ev.data));
+}
+
+function onTelemetry(s) {
+  const now = Date.now() / 1000;
+  if (s.tick_wall_s) {
+    state.latencies.push(1000 * (now - s.tick_wall_s));
+    if (state.latencies.length > 100) state.latencies.shift();
+  }
+  state.latest = s;
+  state.thresholds = s.thresholds;
+  const slip = s.slip.left || s.slip.right;
+  if (slip) state.slipCount += 1;
+  state.samples.push({ t: s.t_s, l: s.fn.left, r: s.fn.right, m: s.fn.min, slip });
+  while (state.samples.length && state.samples[0].t < s.t_s - HISTORY_S) state.samples.shift();
+  if (state.samples.length > 1 && state.samples[state.samples.length - 2].t > s.t_s) state.samples = [state.samples.pop()];
+  applySession(Object.assign({}, s.session, { recording: s.recording, loop: s.loop_status, devices: s.devices }));
+  renderNumbers(s);
+}
+
+const fmt = (v, d = 2) => (v === null || v === undefined ? "—" : Number(v).toFixed(d));
+
+function renderNumbers(s) {
+  const st = $("ctrl-state");
+  st.textContent = s.state;
+  st.className = "badge state state-" + s.state;
+  $("fn-values").textContent = `${fmt(s.fn.left)} / ${fmt(s.fn.right)} / ${fmt(s.fn.min)}`;
+  $("gripper-values").textContent = `${fmt(s.gripper.opening_mm, 1)} mm / ${fmt(s.gripper.effort_nm, 3)} N·m`;
+  $("command-value").textContent = `${fmt(s.gripper.command_mm, 1)} mm (${s.action})`;
+  $("slip-count").textContent = String(state.slipCount);
+  if (s.events.length) $("events").textContent = s.events.join(", ");
+  $("loop-hz").textContent = `${fmt(s.loop.hz, 1)} Hz (step ${s.step})`;
+  $("loop-jitter").textContent = `${fmt(s.loop.jitter_ms, 1)} ms / ${fmt(s.loop.worst_deviation_ms, 1)} ms`;
+  $("loop-overruns").textContent = String(s.loop.overruns);
+  const d = s.dropped;
+  $("dropped").textContent = `recorder refused ${d.recording_refused}, skipped ${d.recording_skipped}, telemetry skipped ${d.telemetry_pump}`;
+  const lat = state.latencies.slice().sort((a, b) => a - b);
+  if (lat.length) $("telemetry-latency").textContent = `p50 ${fmt(lat[Math.floor(lat.length / 2)], 1)} ms`;
+}
+
+function applySession(s) {
+  if (!s) return;
+  state.session = s;
+  for (const b of document.querySelectorAll("#mode-switch button")) b.classList.toggle("on", b.dataset.mode === s.mode);
+  const manual = s.mode === "manual";
+  $("grip-close").disabled = !manual || !s.armed;
+  $("grip-open").disabled = !manual || !s.armed;
+  $("arm").textContent = s.estopped ? "Re-arm (after e-stop)" : "Arm";
+  $("arm").classList.toggle("primary", !s.armed);
+  $("disarm").disabled = !s.armed;
+  const rec = s.recording;
+  const rs = $("rec-state");
+  if (rec) {
+    rs.textContent = `● REC episode ${rec.episode_index} — ${fmt(rec.elapsed_s, 1)} s, ${rec.frames} frames`;
+    rs.className = "on";
+  } else {
+    rs.textContent = "not recording";
+    rs.className = "";
+  }
+  $("rec-start").disabled = !!rec;
+  $("rec-stop").disabled = !rec;
+  $("rec-discard").disabled = !rec;
+  const prev = Number($("ep-count").textContent);
+  $("ep-count").textContent = String(s.episodes_saved);
+  if (s.episodes_saved !== prev) loadEpisodes();
+  const sc = s.scripted;
+  $("scripted").disabled = !!sc;
+  $("scripted-state").textContent = sc ? `scripted operator: ${sc.phase}` :
+    (s.last_scripted ? `last run: ${s.last_scripted.finished ? "finished" : "stopped"}${s.last_scripted.outcome ? " (" + s.last_scripted.outcome + ")" : ""}` : "");
+  if (s.devices) {
+    $("devices").innerHTML = Object.entries(s.devices).map(([n, d]) =>
+      `<span class="${d.connected ? "ok" : "bad"}" title="${escapeHtml(JSON.stringify(d))}">${n}</span>`).join("");
+  }
+  const errs = (s.errors || []).slice(-3);
+  if (s.loop && s.loop.error) errs.push("control loop: " + s.loop.error);
+  $("errors").textContent = errs.join("\n");
+}
+
+function escapeHtml(t) { return t.replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c])); }
+
+// --- plots ------------------------------------------------------------------------------------
+
+function drawFn() {
+  const cv = $("fn-plot"), g = cv.getContext("2d");
+  const W = cv.width, H = cv.height, pad = 28;
+  g.clearRect(0, 0, W, H);
+  const th = state.thresholds, S = state.samples;
+  const yMax = Math.max(5, ...S.map((p) => Math.max(p.l || 0, p.r || 0))) * 1.05;
+  const t1 = S.length ? S[S.length - 1].t : 0, t0 = t1 - HISTORY_S;
+  const X = (t) => pad + ((t - t0) / HISTORY_S) * (W - pad - 4);
+  const Y = (v) => H - pad + 4 - (v / yMax) * (H - pad - 8);
+  g.fillStyle = "#8a94a3"; g.font = "11px sans-serif";
+  for (let v = 0; v <= yMax; v += 1) { g.fillText(String(v), 4, Y(v) + 4); g.fillRect(pad, Y(v), W - pad, 0.3); }
+  if (th) {
+    g.fillStyle = "rgba(62,207,122,0.15)";
+    g.fillRect(pad, Y(th.band_high), W - pad, Y(th.band_low) - Y(th.band_high));
+    g.strokeStyle = "#3ecf7a"; g.setLineDash([4, 4]); line(g, pad, Y(th.band_target), W, Y(th.band_target));
+    g.strokeStyle = "#ff5a5a"; g.setLineDash([6, 3]); line(g, pad, Y(th.onset_fn), W, Y(th.onset_fn));
+    g.setLineDash([]);
+  }
+  g.strokeStyle = "#e25bff";
+  for (const p of S) if (p.slip) line(g, X(p.t), pad / 2, X(p.t), H - pad);
+  series(g, S, X, Y, "l", "#4aa3ff", 1.5);
+  series(g, S, X, Y, "r", "#ffb347", 1.5);
+  series(g, S, X, Y, "m", "#ffffff", 2.5);
+  g.fillStyle = "#8a94a3"; g.fillText(`last ${HISTORY_S} s`, W - 70, H - 8);
+}
+
+function line(g, x0, y0, x1, y1) { g.beginPath(); g.moveTo(x0, y0); g.lineTo(x1, y1); g.stroke(); }
+
+function series(g, S, X, Y, key, color, width) {
+  g.strokeStyle = color; g.lineWidth = width; g.beginPath();
+  let pen = false;
+  for (const p of S) {
+    const v = p[key];
+    if (v === null || v === undefined) { pen = false; continue; }
+    if (pen) g.lineTo(X(p.t), Y(v)); else { g.moveTo(X(p.t), Y(v)); pen = true; }
+  }
+  g.stroke(); g.lineWidth = 1;
+}
+
+function drawCop() {
+  const cv = $("cop-map"), g = cv.getContext("2d"), s = state.latest;
+  g.clearRect(0, 0, cv.width, cv.height);
+  const w = 130, h = 130;
+  ["left", "right"].forEach((side, i) => {
+    const x0 = 10 + i * (w + 20), y0 = 20;
+    g.strokeStyle = "#8a94a3"; g.strokeRect(x0, y0, w, h);
+    g.fillStyle = "#8a94a3"; g.font = "11px sans-serif"; g.fillText(side, x0, 14);
+    if (!s) return;
+    const area = s.contact_area[side] || 0;
+    const [cx, cy] = s.cop[side].map((v) => v || 0);
+    const px = x0 + w / 2 + (cx * w) / 2, py = y0 + h / 2 + (cy * h) / 2;
+    if (area > 0) {
+      g.fillStyle = s.slip[side] ? "#e25bff" : "#3ecf7a";
+      g.beginPath(); g.arc(px, py, 4 + 30 * Math.sqrt(area), 0, 2 * Math.PI); g.globalAlpha = 0.35; g.fill(); g.globalAlpha = 1;
+      g.beginPath(); g.arc(px, py, 3, 0, 2 * Math.PI); g.fill();
+      const [sx, sy] = s.shear[side].map((v) => v || 0);
+      g.strokeStyle = "#ffb347"; g.lineWidth = 2; line(g, px, py, px + sx * 12, py + sy * 12); g.lineWidth = 1;
+    }
+  });
+}
+
+function frameLoop() { drawFn(); drawCop(); requestAnimationFrame(frameLoop); }
+
+// --- video ------------------------------------------------------------------------------------
+
+const STREAMS = ["front", "wrist", "tactile_left", "tactile_right", "tactile_diff"];
+
+function connectVideo() {
+  const q = "streams=" + STREAMS.join(",") + (tokenQuery ? "&" + tokenQuery : "");
+  const ws = new WebSocket(wsBase + "/ws/video?" + q);
+  ws.binaryType = "arraybuffer";
+  const busy = {};
+  ws.onmessage = (ev) => {
+    const buf = ev.data, n = new DataView(buf).getUint32(0, true);
+    const header = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n)));
+    const name = header.stream;
+    const v = state.video[name] || (state.video[name] = { frames: 0, t0: performance.now(), latencyMs: 0 });
+    v.frames += 1;
+    v.latencyMs = 1000 * (Date.now() / 1000 - header.t_encoded_wall_s);
+    if (busy[name]) return;     // still decoding the previous frame: drop this one (latest wins)
+    busy[name] = true;
+    createImageBitmap(new Blob([new Uint8Array(buf, 4 + n)], { type: "image/jpeg" })).then((bmp) => {
+      const cv = $("cam-" + name);
+      cv.getContext("2d").drawImage(bmp, 0, 0, cv.width, cv.height);
+      bmp.close();
+      busy[name] = false;
+    }, () => { busy[name] = false; });
+  };
+  ws.onclose = () => setTimeout(connectVideo, 1000);
+  setInterval(() => {
+    const parts = [];
+    for (const [name, v] of Object.entries(state.video)) {
+      const dt = (performance.now() - v.t0) / 1000;
+      parts.push(`${name} ${fmt(v.frames / dt, 0)} fps`);
+      v.frames = 0; v.t0 = performance.now();
+    }
+    $("video-stats").textContent = parts.join(", ");
+  }, 2000);
+}
+
+// --- controls ---------------------------------------------------------------------------------
+
+const JOINTS = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll"];
+let leader = null;
+let leaderTimer = null;
+
+function buildSliders(pose) {
+  leader = pose;
+  const box = $("leader-sliders");
+  box.innerHTML = "";
+  JOINTS.forEach((name, i) => box.appendChild(slider(name, -3.14, 3.14, 0.01, pose.joints_rad[i], (v) => { leader.joints_rad[i] = v; })));
+  box.appendChild(slider("gripper %", 0, 100, 1, pose.gripper_pct, (v) => { leader.gripper_pct = v; }));
+}
+
+function slider(label, min, max, step, value, onInput) {
+  const row = document.createElement("div");
+  row.className = "slider";
+  row.innerHTML = `<span>${label}</span><input type="range" min="${min}" max="${max}" step="${step}" value="${value}"><span>${fmt(value, 2)}</span>`;
+  const input = row.querySelector("input"), out = row.lastChild;
+  input.addEventListener("input", () => { onInput(Number(input.value)); out.textContent = fmt(input.value, 2); sendLeader(); });
+  row.sync = (v) => { input.value = v; out.textContent = fmt(v, 2); };
+  return row;
+}
+
+function sendLeader() {
+  if (leaderTimer) return;      // at most ~20 updates per second
+  leaderTimer = setTimeout(() => {
+    leaderTimer = null;
+    api("PUT", "/sim/leader", { joints_rad: leader.joints_rad, gripper_pct: leader.gripper_pct }).catch(() => {});
+  }, 50);
+}
+
+const KEYS = { a: [0, 0.03], d: [0, -0.03], w: [1, 0.03], s: [1, -0.03], i: [2, 0.03], k: [2, -0.03],
+  j: [3, 0.03], l: [3, -0.03], u: [4, 0.05], m: [4, -0.05], q: [5, -5], e: [5, 5] };
+
+function onKey(ev) {
+  if (ev.target.tagName === "INPUT" && ev.target.type === "text") return;
+  const k = ev.key.toLowerCase();
+  if (k === " ") { ev.preventDefault(); estop(); return; }
+  if (k === "c") return press("close");
+  if (k === "o") return press("open");
+  if (k === "r" && !ev.ctrlKey) return startRecording();
+  if (ev.shiftKey && k === "s") return api("POST", "/recording/stop").catch(() => {});
+  if (KEYS[k] && leader && state.session && !state.session.scripted) {
+    const [i, d] = KEYS[k];
+    if (i < 5) leader.joints_rad[i] = Math.max(-3.14, Math.min(3.14, leader.joints_rad[i] + d));
+    else leader.gripper_pct = Math.max(0, Math.min(100, leader.gripper_pct + d));
+    const rows = $("leader-sliders").children;
+    rows[i].sync(i < 5 ? leader.joints_rad[i] : leader.gripper_pct);
+    sendLeader();
+  }
+}
+
+function press(dir) { return api("POST", "/gripper/" + dir, { steps: 1 }).catch(() => {}); }
+function estop() { return api("POST", "/session/estop").then(() => toast("EMERGENCY STOP — arm to resume", true)).catch(() => {}); }
+function startRecording() {
+  return api("POST", "/recording/start", { task: $("task").value }).then((r) => toast(`recording episode ${r.episode_index}`)).catch(() => {});
+}
+
+async function loadEpisodes() {
+  const data = await api("GET", "/episodes").catch(() => null);
+  if (!data) return;
+  const body = $("episode-table").querySelector("tbody");
+  body.innerHTML = data.episodes.map((e) => `<tr data-episode="${e.episode_index}"><td>${e.episode_index}</td><td>${e.mode}</td>` +
+    `<td>${escapeHtml(e.object)}</td><td>${e.length_frames}</td><td>${e.suggested_outcome || "—"}</td><td>${escapeHtml(e.task)}</td></tr>`).join("");
+}
+
+async function init() {
+  const st = await api("GET", "/status");
+  $("user").textContent = `${st.user.name} (${st.user.role}${st.user.local ? ", local session" : ""})`;
+  $("object").innerHTML = st.objects.map((o) => `<option ${st.scene && st.scene.object === o ? "selected" : ""}>${o}</option>`).join("");
+  if (st.scene) $("disturbance").checked = st.scene.disturbance;
+  for (const b of document.querySelectorAll("#mode-switch button")) {
+    b.addEventListener("click", () => api("POST", "/session/mode", { mode: b.dataset.mode }).catch(() => {}));
+  }
+  $("arm").onclick = () => api("POST", "/session/arm").then(() => api("GET", "/sim/leader").then(buildSliders)).catch(() => {});
+  $("disarm").onclick = () => api("POST", "/session/disarm").catch(() => {});
+  $("estop").onclick = estop;
+  $("grip-close").onclick = () => press("close");
+  $("grip-open").onclick = () => press("open");
+  $("rec-start").onclick = startRecording;
+  $("rec-stop").onclick = () => api("POST", "/recording/stop").then((r) => toast(`saved episode ${r.episode.episode_index} (${r.episode.frames} frames)`)).catch(() => {});
+  $("rec-discard").onclick = () => api("POST", "/recording/discard").then(() => toast("episode discarded")).catch(() => {});
+  $("reset").onclick = () => api("POST", "/sim/reset", { object: $("object").value, disturbance: $("disturbance").checked })
+    .then(() => api("GET", "/sim/leader").then(buildSliders)).catch(() => {});
+  $("scripted").onclick = () => api("POST", "/sim/scripted", { record: $("scripted-record").checked, task: $("task").value })
+    .then(() => toast("scripted operator running")).catch(() => {});
+  $("refresh-episodes").onclick = loadEpisodes;
+  document.addEventListener("keydown", onKey);
+  buildSliders(await api("GET", "/sim/leader"));
+  loadEpisodes();
+  connectTelemetry();
+  connectVideo();
+  requestAnimationFrame(frameLoop);
+}
+
+init().catch((e) => toast("console start failed: " + e.message, true));
