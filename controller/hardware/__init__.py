@@ -1,0 +1,41 @@
+"""Device interfaces shared by the real drivers and the simulation (see ``interfaces``)."""
+
+from controller.hardware.interfaces import (
+    PIPER_JOINT_NAMES,
+    PIPER_SDK_JOINT_LOWER_RAD,
+    PIPER_SDK_JOINT_UPPER_RAD,
+    SO101_ARM_JOINT_NAMES,
+    Camera,
+    CommandRangeError,
+    DeviceError,
+    DeviceStateError,
+    FollowerArm,
+    FollowerState,
+    GripperLimits,
+    JointLimits,
+    LeaderArm,
+    LeaderState,
+    NotConnectedError,
+    TactileSensor,
+    check_joint_count,
+)
+
+__all__ = [
+    "PIPER_JOINT_NAMES",
+    "PIPER_SDK_JOINT_LOWER_RAD",
+    "PIPER_SDK_JOINT_UPPER_RAD",
+    "SO101_ARM_JOINT_NAMES",
+    "Camera",
+    "CommandRangeError",
+    "DeviceError",
+    "DeviceStateError",
+    "FollowerArm",
+    "FollowerState",
+    "GripperLimits",
+    "JointLimits",
+    "LeaderArm",
+    "LeaderState",
+    "NotConnectedError",
+    "TactileSensor",
+    "check_joint_count",
+]

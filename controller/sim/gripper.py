@@ -1,0 +1,99 @@
+"""Piper parallel gripper: position servo with first-order lag, speed limit and an effort limit.
+
+The opening follows the commanded target through a first-order lag (``time_constant_s``) capped at
+``max_speed_mm_s``. The effort limit caps the finger force at ``effort_nm / effort_lever_m``: when the
+object pushes back harder than that, the fingers stop where they are, so the measured opening
+saturates at the object's wall. With the thin plastic cup this only matters for very small efforts:
+at the reflex's 1 N·m the limit is 20 N, far above the cup's sub-newton range, and the position servo
+squeezes the compliant wall to whatever the command asks for — which is exactly why the gripper
+needs a tactile reflex and not an effort setting.
+
+Effort feedback is the motor's: contact force × lever plus a drive-friction term while moving and
+seeded noise. At 0.25 N of grip it reads ~0.01 N·m, below its noise — the Piper's effort channel
+cannot see a fragile grasp (documented in docs/simulation.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.config_loader import require
+
+
+@dataclass(frozen=True, slots=True)
+class GripperConfig:
+    stroke_mm: float = 70.0
+    time_constant_s: float = 0.05
+    max_speed_mm_s: float = 120.0
+    effort_lever_m: float = 0.05
+    """Finger force per unit motor effort: 2 N·m ↔ 40 N clamping force."""
+    drive_friction_nm: float = 0.04
+    """Effort the drive reports while moving (gearbox and rail friction)."""
+    effort_noise_nm: float = 0.01
+    position_noise_mm: float = 0.02
+
+    def validate(self) -> None:
+        require(self.stroke_mm > 0, "stroke_mm", "must be > 0")
+        require(self.time_constant_s > 0, "time_constant_s", "must be > 0")
+        require(self.max_speed_mm_s > 0, "max_speed_mm_s", "must be > 0")
+        require(self.effort_lever_m > 0, "effort_lever_m", "must be > 0")
+        require(self.drive_friction_nm >= 0, "drive_friction_nm", "must be >= 0")
+        require(self.effort_noise_nm >= 0, "effort_noise_nm", "must be >= 0")
+        require(self.position_noise_mm >= 0, "position_noise_mm", "must be >= 0")
+
+
+class GripperSim:
+    """Opening state of the two fingers (symmetric about the TCP)."""
+
+    def __init__(
+        self, config: GripperConfig, rng: np.random.Generator, initial_mm: float | None = None
+    ) -> None:
+        config.validate()
+        self.config = config
+        self._rng = rng
+        self.opening_mm = config.stroke_mm if initial_mm is None else initial_mm
+        self.velocity_mm_s = 0.0
+        self.target_mm = self.opening_mm
+        self.effort_limit_nm = 1.0
+        self.enabled = True
+        self.blocked = False
+        """The effort limit stopped the fingers on the last step."""
+
+    def command(self, target_mm: float, effort_nm: float) -> None:
+        self.target_mm = min(max(target_mm, 0.0), self.config.stroke_mm)
+        self.effort_limit_nm = max(0.0, effort_nm)
+
+    @property
+    def force_limit_n(self) -> float:
+        return self.effort_limit_nm / self.config.effort_lever_m
+
+    def step(self, dt_s: float, resisting_force_at) -> None:
+        """Advance by ``dt_s``. ``resisting_force_at(opening_mm)`` is the object's push-back at a
+        candidate opening (0 without contact)."""
+        cfg = self.config
+        previous = self.opening_mm
+        if not self.enabled:
+            self.velocity_mm_s = 0.0
+            return
+        desired = (self.target_mm - self.opening_mm) / cfg.time_constant_s
+        v = max(-cfg.max_speed_mm_s, min(cfg.max_speed_mm_s, desired))
+        candidate = self.opening_mm + v * dt_s
+        self.blocked = False
+        if v < 0.0 and resisting_force_at(candidate) > self.force_limit_n:
+            candidate = self.opening_mm  # the motor cannot push harder: fingers stop at the wall
+            self.blocked = True
+        self.opening_mm = min(max(candidate, 0.0), cfg.stroke_mm)
+        self.velocity_mm_s = (self.opening_mm - previous) / dt_s
+
+    def measured_opening_mm(self) -> float:
+        noise = self._rng.normal(0.0, self.config.position_noise_mm) if self.config.position_noise_mm else 0.0
+        return min(max(self.opening_mm + noise, 0.0), self.config.stroke_mm)
+
+    def measured_effort_nm(self, contact_force_n: float) -> float:
+        cfg = self.config
+        moving = abs(self.velocity_mm_s) > 0.5
+        friction = cfg.drive_friction_nm if moving else 0.0
+        noise = self._rng.normal(0.0, cfg.effort_noise_nm) if cfg.effort_noise_nm else 0.0
+        return max(0.0, contact_force_n * cfg.effort_lever_m + friction + noise)

@@ -1,0 +1,246 @@
+"""The simulated station: one world, its six devices and the clock they share.
+
+``SimStation.advance_to(t)`` steps the world and lets every image stream take the exposures that
+fall due, so the devices see a consistent time line. Two ways to drive it:
+
+* headless (``controller.sim.episode``): the caller advances simulated time as fast as it can and
+  uses ``now_s`` as the injected clock of the control loop — much faster than real time;
+* live (``RealtimeDriver``): a thread advances the world with the wall clock, and the devices are read
+  by the station's own threads exactly like real hardware.
+
+All device state is guarded by ``lock`` (re-entrant), so both modes are safe.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+from controller.config_loader import validate_tree
+from controller.sim.cameras import SceneRenderer
+from controller.sim.cup import CupModel
+from controller.sim.devices import (
+    CachedGelRenderer,
+    FrameStream,
+    SimFollowerArm,
+    SimLeaderArm,
+    contact_state,
+    unavailable_backend,
+)
+from controller.sim.scenario import Scenario, sample_scenario
+from controller.sim.world import SimWorld, WorldSnapshot
+from controller.station_config import StationConfig
+from controller.tactile import SensorCalibration
+
+
+class StationHardware:
+    """The simulated sensors' fixed properties, shared by every episode of a session.
+
+    The renderers (gel texture, camera noise banks) and — once made — the tactile calibration belong
+    to the physical sensors, not to an episode: building them costs more than a second, and one
+    calibration is valid for every episode on the same sensors (as on the real station, which
+    calibrates once at start-up). Everything here is deterministic given the station config and its
+    ``sim.seed``; sharing it never changes an episode's frames (tested).
+    """
+
+    def __init__(self, config: StationConfig | None = None) -> None:
+        self.config = config or StationConfig()
+        validate_tree(self.config)
+        sim = self.config.sim
+        self.seed = sim.seed
+        self.tactile_left = CachedGelRenderer(sim.tactile_left.renderer, seed=self.seed * 7 + 21)
+        self.tactile_right = CachedGelRenderer(sim.tactile_right.renderer, seed=self.seed * 7 + 22)
+        self._scenes: dict[tuple[str, str], SceneRenderer] = {}
+        self.calibration: tuple[SensorCalibration, SensorCalibration] | None = None
+        """(left, right) tactile calibration, set by the first episode that calibrates."""
+
+    def scene(self, mount: str, cup: CupModel) -> SceneRenderer:
+        """The RGB renderer of ``mount`` ("front" or "wrist") for scenes with ``cup``."""
+        key = (mount, cup.name)
+        renderer = self._scenes.get(key)
+        if renderer is None:
+            sim = self.config.sim
+            cfg = sim.front_camera if mount == "front" else sim.wrist_camera
+            renderer = SceneRenderer(cfg, mount, cup, seed=self.seed * 131 + (11 if mount == "front" else 12))
+            self._scenes[key] = renderer
+        return renderer
+
+
+class SimStation:
+    """World + follower, leader, front and wrist cameras and the two tactile sensors."""
+
+    def __init__(
+        self,
+        config: StationConfig | None = None,
+        scenario: Scenario | None = None,
+        seed: int | None = None,
+        hardware: StationHardware | None = None,
+    ) -> None:
+        self.config = config or (hardware.config if hardware is not None else StationConfig())
+        validate_tree(self.config)
+        if hardware is not None and hardware.config != self.config:
+            raise ValueError("the shared StationHardware was built for a different station config")
+        for device in ("follower", "leader", "front_camera", "wrist_camera", "tactile_left", "tactile_right"):
+            backend = getattr(self.config.devices, device)
+            if backend.value != "sim":
+                raise unavailable_backend(device, backend.value)
+        sim = self.config.sim
+        self.seed = sim.seed if seed is None else seed
+        # The devices' identity (gel texture, camera noise banks and their per-frame windows) comes
+        # from the station seed: the same physical sensors serve every episode of a session, so one
+        # tactile calibration is valid for all of them. The episode seed drives the world.
+        self.hardware = hardware or StationHardware(self.config)
+        self.hardware_seed = sim.seed
+        self.scenario = scenario or sample_scenario(self.seed, sim.object, sim.disturbance)
+        self.lock = threading.RLock()
+        self.world = SimWorld(self.scenario, sim.world, seed=self.seed)
+        cup = self.scenario.cup
+        pad = sim.world.pad
+        self.follower = SimFollowerArm(
+            self, self.config.joint_limits, self.config.gripper_limits, sim.follower_feedback_hz
+        )
+        self.leader = SimLeaderArm(self)
+        self._snapshot_step = -1
+        self._snapshot: WorldSnapshot | None = None
+
+        def camera(name: str, mount: str, cfg, seed_tag: int) -> FrameStream:
+            renderer = self.hardware.scene(mount, cup)
+            stream_seed = self.hardware_seed * 1000003 + seed_tag
+
+            def render(snap: WorldSnapshot, seq: int) -> object:
+                return renderer.render(snap, stream_seed + seq * 7919)
+
+            return FrameStream(self, name, cfg.fps, cfg.latency_s, cfg.phase_s, render, self._shared_snapshot)
+
+        def tactile(name: str, left: bool, cfg, seed_tag: int) -> FrameStream:
+            renderer = self.hardware.tactile_left if left else self.hardware.tactile_right
+            stream_seed = self.hardware_seed * 1000003 + seed_tag
+
+            def capture() -> object:
+                contacts = self.world.contacts()
+                return contact_state(contacts[0] if left else contacts[1], pad, mirror=not left)
+
+            def render(state, seq: int) -> object:
+                return renderer.render(state, stream_seed + seq * 7919)
+
+            stream = FrameStream(self, name, cfg.fps, cfg.latency_s, cfg.phase_s, render, capture)
+            stream.gel = renderer  # type: ignore[attr-defined]  # exposed for cache statistics
+            return stream
+
+        self.front_camera = camera("front_camera", "front", sim.front_camera, 11)
+        self.wrist_camera = camera("wrist_camera", "wrist", sim.wrist_camera, 12)
+        self.tactile_left = tactile("tactile_left", True, sim.tactile_left, 21)
+        self.tactile_right = tactile("tactile_right", False, sim.tactile_right, 22)
+        self.streams = (self.front_camera, self.wrist_camera, self.tactile_left, self.tactile_right)
+        self._step_hooks: list[Callable[[], None]] = []
+        for stream in self.streams:
+            stream.expose(self.world.t_s)
+
+    @property
+    def now_s(self) -> float:
+        """Station time (s): the simulated clock every device and the control loop share."""
+        return self.world.t_s
+
+    def clock(self) -> float:
+        return self.world.t_s
+
+    def connect_all(self) -> None:
+        for device in (self.follower, self.leader, *self.streams):
+            device.connect()
+
+    def close_all(self) -> None:
+        for device in (self.follower, self.leader, *self.streams):
+            device.close()
+
+    def add_step_hook(self, hook: Callable[[], None]) -> None:
+        """Run ``hook()`` after every physics step (under the lock); used by recorders of ground truth."""
+        self._step_hooks.append(hook)
+
+    def _shared_snapshot(self) -> WorldSnapshot:
+        # Both cameras exposing on the same physics step share one snapshot.
+        if self._snapshot_step != self.world.steps or self._snapshot is None:
+            self._snapshot = self.world.snapshot()
+            self._snapshot_step = self.world.steps
+        return self._snapshot
+
+    def advance_to(self, t_s: float) -> None:
+        """Step the world to ``t_s``, taking every exposure that falls due on the way."""
+        world = self.world
+        target = round(t_s * world.config.physics_hz)
+        streams = self.streams
+        hooks = self._step_hooks
+        with self.lock:
+            next_exposure = min(stream.next_capture_s for stream in streams)
+            while world.steps < target:
+                world.step()
+                now = world.t_s
+                if now + 1e-12 >= next_exposure:
+                    for stream in streams:
+                        if stream.next_capture_s <= now + 1e-12:
+                            stream.expose(now)
+                    next_exposure = min(stream.next_capture_s for stream in streams)
+                for hook in hooks:
+                    hook()
+
+
+class RealtimeDriver:
+    """Advances a ``SimStation`` with the wall clock on a background thread (live station).
+
+    ``rate`` scales simulated time against the wall clock (1.0 = real time). The thread catches up in
+    bounded chunks so a stalled host cannot make it spin forever on a huge backlog.
+    """
+
+    def __init__(
+        self,
+        station: SimStation,
+        rate: float = 1.0,
+        tick_s: float = 0.002,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+        max_catch_up_s: float = 0.25,
+    ) -> None:
+        if rate <= 0 or tick_s <= 0 or max_catch_up_s <= 0:
+            raise ValueError("rate, tick_s and max_catch_up_s must be > 0")
+        self._station = station
+        self._rate = rate
+        self._tick_s = tick_s
+        self._clock = clock
+        self._sleep = sleep
+        self._max_catch_up_s = max_catch_up_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+        self.dropped_s = 0.0
+        """Simulated time skipped because the host fell more than ``max_catch_up_s`` behind."""
+
+    def start(self) -> None:
+        if self._thread is not None and self._thread.is_alive():
+            raise RuntimeError("realtime driver already running")
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="sim-world", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def _run(self) -> None:
+        try:
+            wall0 = self._clock()
+            sim0 = self._station.now_s
+            while not self._stop.is_set():
+                wanted = sim0 + (self._clock() - wall0) * self._rate - self.dropped_s
+                behind = wanted - self._station.now_s
+                if behind > self._max_catch_up_s:
+                    self.dropped_s += behind - self._max_catch_up_s
+                    wanted = self._station.now_s + self._max_catch_up_s
+                self._station.advance_to(wanted)
+                self._sleep(self._tick_s)
+        except BaseException as exc:  # kept for the owner to report; the thread must not die silently
+            self.error = exc

@@ -1,0 +1,84 @@
+"""``reflex-station collect``: argument errors exit 2 with a clear message; a run prints and writes."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import pytest
+
+from controller import collect
+from server import cli
+
+
+def _error(capsys, argv) -> str:
+    with pytest.raises(SystemExit) as info:
+        cli.main(argv)
+    assert info.value.code == 2
+    return capsys.readouterr().err
+
+
+def test_argument_errors_exit_2_with_a_message(capsys):
+    assert "--episodes: must be at least 1, got -3" in _error(
+        capsys, ["collect", "--mode", "reflex", "--episodes", "-3"]
+    )
+    assert "--episodes: expected a whole number" in _error(
+        capsys, ["collect", "--mode", "reflex", "--episodes", "x"]
+    )
+    assert "--mode: invalid choice: 'auto'" in _error(capsys, ["collect", "--mode", "auto"])
+    assert "--object: invalid choice: 'mug'" in _error(
+        capsys, ["collect", "--mode", "manual", "--object", "mug"]
+    )
+    assert "--seed: must be >= 0" in _error(capsys, ["collect", "--mode", "manual", "--seed", "-1"])
+    assert "--mode" in _error(capsys, ["collect"])  # required
+
+
+def test_unwritable_out_exits_2_before_running(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert cli.main(["collect", "--mode", "reflex", "--out", str(blocker)]) == 2
+    assert "exists and is not a directory" in capsys.readouterr().err
+    assert cli.main(["collect", "--mode", "reflex", "--out", str(blocker / "sub")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("reflex-station collect: error: --out") and "not writable" in err
+    assert err.count("\n") == 1
+
+
+def test_collect_runs_episodes_prints_a_table_and_writes_a_summary(tmp_path):
+    out = tmp_path / "run"
+    parser = collect.argparse.ArgumentParser()
+    collect.add_arguments(parser)
+    args = parser.parse_args(["--mode", "reflex", "--episodes", "2", "--seed", "7", "--out", str(out)])
+    stream = io.StringIO()
+    assert collect.run(args, stream=stream) == 0
+    text = stream.getvalue()
+    lines = [line for line in text.splitlines() if line.strip().startswith(("0 ", "1 "))]
+    assert len(lines) == 2 and " 7 " in lines[0] and " 8 " in lines[1]
+    assert "summary: stable" in text
+    with (out / "episodes.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["seed"] for r in rows] == ["7", "8"]
+    assert all(r["label"] in ("stable", "loose", "drop") for r in rows)
+    payload = json.loads((out / "summary.json").read_text())
+    assert payload["command"]["mode"] == "reflex" and payload["summary"]["episodes"] == 2
+    assert sum(payload["summary"]["counts"].values()) == 2
+    assert len(payload["episodes"]) == 2
+
+
+def test_recorder_receives_every_frame(tmp_path: Path):
+    received: list[int] = []
+    closed: list[object] = []
+
+    class Sink:
+        def __call__(self, record) -> None:
+            received.append(record.index)
+
+        def close(self, result) -> None:
+            closed.append(result)
+
+    options = collect.CollectOptions("manual", 1, 3, "paper_cup", False, None)
+    results = collect.collect_episodes(options, io.StringIO(), recorder=lambda _i, _runner: Sink())
+    assert received == list(range(results[0].frames))
+    assert closed == results
