@@ -38,7 +38,8 @@ from controller.loop import ControlLoop, LoopConfig, StepRecord
 from controller.reflex import ReflexConfig, ReflexController, ReflexThresholds
 from controller.ring import Subscription
 from controller.sim.cup import CUPS
-from controller.sim.operators import OperatorConfig, OperatorView, ScriptedOperator
+from controller.sim.episode import operator_view
+from controller.sim.operators import OperatorConfig, ScriptedOperator
 from controller.sim.outcome import judge_outcome
 from controller.sim.scenario import sample_scenario
 from controller.sim.station import RealtimeDriver, SimStation
@@ -114,20 +115,6 @@ class RecordingInfo:
     refused: int
     skipped: int
     """Frames not offered because a camera had no frame yet."""
-
-
-def operator_view(station: SimStation, state: FollowerState, record: StepRecord | None) -> OperatorView:
-    """What the simulated operator perceives, by the headless runner's own rules.
-
-    ``EpisodeRunner._view`` only reads ``self.station``; calling it with a stand-in keeps the live and
-    headless operators seeing exactly the same thing (it should become a module-level function of
-    ``controller.sim.episode``).
-    """
-    from types import SimpleNamespace
-
-    from controller.sim.episode import EpisodeRunner
-
-    return EpisodeRunner._view(SimpleNamespace(station=station), state, record)  # type: ignore[arg-type]
 
 
 class _Rig:
@@ -828,31 +815,14 @@ class StationRuntime:
         return summary
 
     def _index_episode(self, rec: dict[str, Any], summary: dict[str, Any]) -> None:
-        from storage.index.reindex import EpisodeRecord, ensure_dataset, index_episode, read_dataset_info
+        from storage.episode_recorder import index_saved_episode
 
-        info = read_dataset_info(self.dataset_root)
-        meta = {
-            "mode": rec["mode"],
-            "operator": rec["operator"],
-            "object": rec["object"],
-            "condition": rec["condition"],
-            "seed": rec["seed"],
-        }
+        meta = {key: rec[key] for key in ("mode", "operator", "object", "condition", "seed")}
         if "suggested_outcome" in summary:
             meta["suggested_outcome"] = summary["suggested_outcome"]
             meta["suggested_deformation"] = summary["suggested_deformation"]
-        record = EpisodeRecord(
-            index=rec["episode_index"],
-            length=summary["frames"],
-            fps=info.fps,
-            task=rec["task"],
-            metadata=meta,
-            fn_min=np.asarray(rec["fn_min"], dtype=np.float64),
-            dropped_frames=summary["dropped_frames"],
-        )
-        with self._index.transaction() as session:
-            dataset = ensure_dataset(session, self.dataset_root, info)
-            index_episode(session, dataset, record)
+        index_saved_episode(self._index, self.dataset_root, rec["episode_index"], summary["frames"],
+                            rec["task"], meta, rec["fn_min"], summary["dropped_frames"])
 
     def episodes(self) -> list[dict[str, Any]]:
         from sqlalchemy import select

@@ -145,16 +145,26 @@ class EpisodeRecorder:
         ep.fn_min.append(float(frame["tactile.fn_min"][0]))
 
     def _index_episode(self, report: EpisodeReport, ep: _Open, suggested: dict[str, Any]) -> None:
-        from storage.index.reindex import EpisodeRecord, ensure_dataset, index_episode, read_dataset_info
-
-        info = read_dataset_info(self.root)
         meta = ep.metadata
         metadata = {"mode": CollectionMode(meta.collection_mode).value, "operator": meta.operator,
                     "object": meta.object_name, "condition": meta.condition, "seed": meta.seed, **suggested}
-        record = EpisodeRecord(index=report.episode_index, length=report.length, fps=info.fps, task=ep.task,
-                               metadata=metadata, fn_min=np.asarray(ep.fn_min, dtype=np.float64),
-                               dropped_frames=report.refused_frames)
         assert self._index is not None
-        with self._index.transaction() as session:
-            dataset = ensure_dataset(session, self.root, info)
-            index_episode(session, dataset, record)
+        index_saved_episode(self._index, self.root, report.episode_index, report.length, ep.task, metadata,
+                            ep.fn_min, report.refused_frames)
+
+
+def index_saved_episode(index: Any, root: Path, episode_index: int, length: int, task: str,
+                        metadata: dict[str, Any], fn_min: Any, dropped_frames: int) -> None:
+    """Add (or update) one saved episode's index row, with its tactile summary from ``fn_min``.
+
+    ``metadata`` holds mode, operator, object, condition, seed and optionally the simulator's
+    ``suggested_outcome`` / ``suggested_deformation``; ``index`` is an open ``IndexDB``.
+    """
+    from storage.index.reindex import EpisodeRecord, ensure_dataset, index_episode, read_dataset_info
+
+    info = read_dataset_info(root)
+    record = EpisodeRecord(index=episode_index, length=length, fps=info.fps, task=task, metadata=metadata,
+                           fn_min=np.asarray(fn_min, dtype=np.float64), dropped_frames=dropped_frames)
+    with index.transaction() as session:
+        dataset = ensure_dataset(session, root, info)
+        index_episode(session, dataset, record)
