@@ -14,17 +14,20 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Any
 
-from fastapi import FastAPI, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from controller.config_loader import ConfigError
 from controller.hardware.interfaces import DeviceError
+from server.api.deps import staff
 from server.api.labeling import LabelingConfig
-from server.auth import USERS_FILE, AuthError, AuthPolicy, UserStore
+from server.auth import USERS_FILE, AuthError, AuthPolicy, Principal, UserStore
 from server.runtime import STREAM_NAMES, RuntimeConfig, RuntimeConflict, StationRuntime
 from server.streams import CameraStreams, StreamConfig
+from server.viewer import Viewer3D, ViewerConfig, runtime_source
 
 log = logging.getLogger("reflex_station.server")
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
@@ -36,6 +39,8 @@ class ServerSettings:
     auth_required: bool = False
     streams: StreamConfig = field(default_factory=StreamConfig)
     labeling: LabelingConfig = field(default_factory=LabelingConfig)
+    viewer: ViewerConfig = field(default_factory=ViewerConfig)
+    """3D view (viser) on 127.0.0.1; port 0 (the default here) disables it, ``serve`` enables it."""
 
 
 def _conflict(_req: Request, exc: Exception) -> JSONResponse:
@@ -63,9 +68,17 @@ def create_app(
         app.state.runtime, app.state.telemetry, app.state.streams = runtime, pump, streams
         pump.start()
         streams.start()
+        viewer = Viewer3D(runtime_source(runtime), settings.viewer)
+        app.state.viewer = viewer
+        if settings.viewer.enabled:
+            try:
+                viewer.start()
+            except Exception:  # the console works without the 3D view; /api/viewer says why
+                log.exception("3D view did not start")
         try:
             yield
         finally:
+            viewer.stop()
             streams.stop()
             pump.stop()
             runtime.stop()
@@ -96,6 +109,11 @@ def create_app(
 
     if (WEB_DIR / "static").is_dir():
         app.mount("/static", StaticFiles(directory=WEB_DIR / "static"), name="static")
+
+    @app.get("/api/viewer")
+    def viewer_info(request: Request, who: Annotated[Principal, Depends(staff)]) -> dict[str, Any]:
+        """Where the console's 3D view (viser, loopback only) is served, or why it is not."""
+        return request.app.state.viewer.info()
 
     @app.get("/", include_in_schema=False)
     def root() -> RedirectResponse:

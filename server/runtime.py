@@ -509,6 +509,7 @@ class StationRuntime:
             "cup_bottom_m": list(snap.cup_bottom_m),
             "cup_axis": list(snap.cup_axis),
             "cup_mode": snap.cup_mode.value,
+            "dent_visible": snap.dent_visible,
             "cup": {
                 "height_m": rig.scenario.cup.height_m,
                 "top_diameter_m": rig.scenario.cup.top_diameter_m,

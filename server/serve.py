@@ -59,7 +59,20 @@ def _settings(args: argparse.Namespace) -> Any:
 
         station_kwargs["station"] = load_station_config(args.config)
     runtime = RuntimeConfig(data_dir=Path(args.data_dir), on_stop=OnStop(args.on_stop), **station_kwargs)
-    return ServerSettings(runtime=runtime, auth_required=args.auth)
+    return ServerSettings(runtime=runtime, auth_required=args.auth, viewer=_viewer_config(args))
+
+
+def _viewer_config(args: argparse.Namespace) -> Any:
+    from controller.config_loader import ConfigError
+    from server.viewer import ViewerConfig
+
+    port = getattr(args, "viewer_port", None)
+    viewer = ViewerConfig(port=args.port + 1 if port is None else port)
+    try:
+        viewer.validate()
+    except ConfigError as exc:
+        raise ConfigError("--viewer-port", exc.reason) from exc
+    return viewer
 
 
 def _users(args: argparse.Namespace) -> int:
@@ -95,6 +108,12 @@ def register(subparsers: Any) -> None:
     )
     serve.add_argument("--host", default="127.0.0.1", help="address to listen on (default: %(default)s)")
     serve.add_argument("--port", type=int, default=8000, help="HTTP port (default: %(default)s)")
+    serve.add_argument(
+        "--viewer-port",
+        type=int,
+        default=None,
+        help="3D view (viser) port, always on 127.0.0.1 (default: --port + 1; 0 disables it)",
+    )
     serve.add_argument(
         "--auth",
         action="store_true",

@@ -302,6 +302,35 @@ async function loadEpisodes() {
     `<td>${escapeHtml(e.object)}</td><td>${e.length_frames}</td><td>${e.suggested_outcome || "—"}</td><td>${escapeHtml(e.task)}</td></tr>`).join("");
 }
 
+// --- 3D view (viser on its own loopback-only port, embedded in an iframe) ----------------------
+
+const LOOPBACK = ["127.0.0.1", "localhost", "[::1]"];
+
+function setupViewer(v) {
+  const box = $("view3d");
+  if (!v.enabled || !v.running) {
+    box.textContent = v.enabled
+      ? `3D view did not start: ${v.error || "unknown reason"}`
+      : "3D view disabled on this server (start it with `reflex-station serve --viewer-port N`; 0 disables it)";
+    $("view3d-box").classList.add("disabled");
+    return;
+  }
+  // viser has no authentication, so it listens on 127.0.0.1 only: reachable from the station computer.
+  const host = LOOPBACK.includes(location.hostname) ? location.hostname : "127.0.0.1";
+  const url = `http://${host}:${v.port}/`;
+  const link = $("view3d-link");
+  link.href = url;
+  link.hidden = false;
+  if (!LOOPBACK.includes(location.hostname)) {
+    box.textContent = `3D view is served on the station computer only (${v.url}); open it there or through an SSH tunnel`;
+    return;
+  }
+  const frame = document.createElement("iframe");
+  frame.src = url;
+  frame.title = "3D view of the arm and cup";
+  box.replaceChildren(frame);
+}
+
 async function init() {
   const st = await api("GET", "/status");
   $("user").textContent = `${st.user.name} (${st.user.role}${st.user.local ? ", local session" : ""})`;
@@ -326,6 +355,7 @@ async function init() {
   document.addEventListener("keydown", onKey);
   buildSliders(await api("GET", "/sim/leader"));
   loadEpisodes();
+  api("GET", "/viewer").then(setupViewer).catch(() => { $("view3d").textContent = "3D view unavailable"; });
   connectTelemetry();
   connectVideo();
   requestAnimationFrame(frameLoop);
