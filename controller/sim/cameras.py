@@ -97,8 +97,19 @@ class _Projector:
         # World → homogeneous pixels in one affine map (intrinsics folded into the rotation): a frame
         # projects a few hundred points in several calls, so fewer numpy operations matter.
         k = np.array([[self.f, 0.0, self.cx], [0.0, self.f, self.cy], [0.0, 0.0, 1.0]])
+        self._k = k
         self._a_t = (k @ rotation).T
         self._b = -(k @ rotation) @ eye
+
+    def moved(self, rotation: np.ndarray, eye: np.ndarray) -> _Projector:
+        """The same intrinsics at another pose (cheaper than a new projector: one per wrist frame)."""
+        out = _Projector.__new__(_Projector)
+        out.f, out.cx, out.cy, out._k = self.f, self.cx, self.cy, self._k
+        out.r, out.eye = rotation, eye
+        kr = self._k @ rotation
+        out._a_t = kr.T
+        out._b = -(kr @ eye)
+        return out
 
     def cam(self, points: np.ndarray) -> np.ndarray:
         return (points - self.eye) @ self.r.T
@@ -176,6 +187,7 @@ class SceneRenderer:
         right = _cross(forward, np.array([1.0, 0.0, 0.0]))
         right /= np.linalg.norm(right)
         self._wrist_rows = np.stack([right, _cross(forward, right), forward])  # tool → camera rows
+        self._wrist_template = _Projector(self._wrist_rows, self._wrist_eye, w, h, config.hfov_deg)
         # Table grid lines (world, metres) and the unit circle used for cup rings.
         xs = np.arange(0.0, 0.75, 0.05)
         ys = np.arange(-0.45, 0.46, 0.05)
@@ -222,13 +234,7 @@ class SceneRenderer:
         r = np.asarray(snap.tcp_rotation, dtype=float).reshape(3, 3)
         tcp = np.asarray(snap.tcp_m, dtype=float)
         # The camera is fixed to the tool: its world pose is the tool pose times a constant mount.
-        return _Projector(
-            self._wrist_rows @ r.T,
-            tcp + r @ self._wrist_eye,
-            self.config.width,
-            self.config.height,
-            self.config.hfov_deg,
-        )
+        return self._wrist_template.moved(self._wrist_rows @ r.T, tcp + r @ self._wrist_eye)
 
     # --- static scene -----------------------------------------------------------------------------
 
@@ -264,7 +270,7 @@ class SceneRenderer:
         a, b = ends[0::2], ends[1::2]
         da, db = depth[0::2], depth[1::2]
         visible = (da > 0.02) & (db > 0.02)
-        if np.any(visible):
+        if visible.any():
             segments = np.stack([_pts(a[visible]), _pts(b[visible])], axis=1)
             cv2.polylines(image, list(segments), False, self._grid_bgr, 1, cv2.LINE_8, _SHIFT)
         ring = np.column_stack(
@@ -275,7 +281,7 @@ class SceneRenderer:
             ]
         )
         uv, depth = proj.project(ring)
-        if np.all(depth > 0.02):
+        if depth.min() > 0.02:
             cv2.polylines(image, [_pts(uv)], True, self._marker_bgr, 2, cv2.LINE_8, _SHIFT)
 
     def _static_front(self, place: tuple[float, float]) -> np.ndarray:
@@ -385,7 +391,7 @@ class SceneRenderer:
         rings = self._cup_rings(snap, tuple(heights))
         n = self._circle.shape[0]
         uv, depth = proj.project(rings.reshape(-1, 3))
-        if np.any(depth <= 0.02):
+        if depth.min() <= 0.02:
             return None
         return _pts(uv).reshape(len(heights), n, 2)
 
@@ -412,7 +418,7 @@ class SceneRenderer:
         tip = np.asarray(push.point_m, dtype=float)
         tail = tip - 0.18 * f / n + np.array([0.0, 0.0, 0.08])
         uv, depth = proj.project(np.stack([tip, tail]))
-        if np.all(depth > 0.02):
+        if depth.min() > 0.02:
             p = _pts(uv)
             cv2.line(image, tuple(p[0]), tuple(p[1]), self._stick_bgr, 5, cv2.LINE_AA, _SHIFT)
 

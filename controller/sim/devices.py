@@ -340,14 +340,15 @@ class CachedGelRenderer:
             else:
                 self._cache.move_to_end(key)
                 self.cache_hits += 1
-        image = clean.copy()
-        if self.config.noise_sigma > 0.0:
-            mixed = (frame_seed * 2654435761 + 0x85EBCA6B) & 0xFFFFFFFF
-            k = mixed % self._BANK
-            dy = (mixed >> 8) % (self._PAD + 1)
-            h = self.config.height
-            cv2.add(image, self._noise_pos[k, dy : dy + h], dst=image)
-            cv2.subtract(image, self._noise_neg[k, dy : dy + h], dst=image)
+        if self.config.noise_sigma <= 0.0:
+            return clean.copy()
+        mixed = (frame_seed * 2654435761 + 0x85EBCA6B) & 0xFFFFFFFF
+        k = mixed % self._BANK
+        dy = (mixed >> 8) % (self._PAD + 1)
+        h = self.config.height
+        # The first add writes the new frame (no separate copy of the cached shading).
+        image = cv2.add(clean, self._noise_pos[k, dy : dy + h])
+        cv2.subtract(image, self._noise_neg[k, dy : dy + h], dst=image)
         return image
 
 

@@ -222,8 +222,12 @@ class GelRenderer:
         c, s = math.cos(angle_rad), math.sin(angle_rad)
         dx = self._xs[y_lo:y_hi, x_lo:x_hi] - np.float32(x0)
         dy = self._ys[y_lo:y_hi, x_lo:x_hi] - np.float32(y0)
-        u = (dx * np.float32(c / a_px)) + (dy * np.float32(s / a_px))
-        v = (dy * np.float32(c / b_px)) - (dx * np.float32(s / b_px))
+        u = dx * np.float32(c / a_px)
+        v = dy * np.float32(c / b_px)
+        dx *= np.float32(s / b_px)
+        v -= dx
+        dy *= np.float32(s / a_px)
+        u += dy
         return u, v
 
     def _shade_contact(self, image: np.ndarray, state: ContactState) -> None:
@@ -256,9 +260,14 @@ class GelRenderer:
         channels = [gain * flat[oy_lo:oy_hi, ox_lo:ox_hi] for flat in self._flat_ch]
         if dimple is not None:  # None: only the sheared halo of an off-image patch is visible
             self._shade_dimple(channels, gain, outer, dimple, state, x0, y0, a_px, b_px)
-        out = cv2.merge(channels)
-        np.clip(out, 0.0, 255.0, out=out)
-        image[oy_lo:oy_hi, ox_lo:ox_hi] = (out + np.float32(0.5)).astype(np.uint8)
+        # Round each float plane to uint8 before interleaving: merging bytes moves a quarter of the
+        # data of merging floats (same values as clip, +0.5 and truncate on the merged image).
+        planes = []
+        for plane in channels:
+            np.clip(plane, 0.0, 255.0, out=plane)
+            plane += np.float32(0.5)
+            planes.append(plane.astype(np.uint8))
+        image[oy_lo:oy_hi, ox_lo:ox_hi] = cv2.merge(planes)
 
     def _shade_dimple(self, channels: list[np.ndarray], gain: np.ndarray, outer: tuple[int, int, int, int],
                       dimple: tuple[int, int, int, int], state: ContactState, x0: float, y0: float,
@@ -271,27 +280,53 @@ class GelRenderer:
         # follows analytically from dh/d(r^2) and d(r^2)/dx, d(r^2)/dy.
         dx_lo, dy_lo, dx_hi, dy_hi = dimple
         u, v = self._ellipse_coords(dimple, x0, y0, a_px, b_px, state.angle_rad)
-        inside = np.maximum(np.float32(1.0) - (u * u + v * v), np.float32(0.0))
+        # In-place arithmetic in the same operation order as the plain expressions (bit-identical
+        # images): the box is small, so temporaries and their allocation dominate otherwise.
+        inside = u * u
+        inside += v * v
+        np.subtract(np.float32(1.0), inside, out=inside)
+        np.maximum(inside, np.float32(0.0), out=inside)
         depth_px = cfg.indent_depth_per_n * state.normal_force_n ** cfg.indent_exponent * w / 2.0
         p = cfg.profile_exponent
-        # inside ** (p - 1), zero outside the ellipse (0 ** 0 would be 1 for p = 1)
-        base = np.where(inside > 0.0, inside ** np.float32(p - 1.0), np.float32(0.0))
+        # inside ** (p - 1) is already 0 outside the ellipse, except for p = 1 (0 ** 0 is 1)
+        base = np.power(inside, np.float32(p - 1.0)) if p > 1.0 else (inside > 0.0).astype(np.float32)
         height = base * inside
-        slope = base * np.float32(-2.0 * p * depth_px)  # 2 * dh/d(r^2)
+        slope = base
+        slope *= np.float32(-2.0 * p * depth_px)  # 2 * dh/d(r^2)
         c, s = math.cos(state.angle_rad), math.sin(state.angle_rad)
-        gx = slope * (u * np.float32(c / a_px) - v * np.float32(s / b_px))
-        gy = slope * (u * np.float32(s / a_px) + v * np.float32(c / b_px))
+        tmp = v * np.float32(s / b_px)
+        gx = u * np.float32(c / a_px)
+        gx -= tmp
+        gx *= slope
+        np.multiply(v, np.float32(c / b_px), out=tmp)
+        gy = u * np.float32(s / a_px)
+        gy += tmp
+        gy *= slope
         # The gel surface is z = -h: its outward normal is (dh/dx, dh/dy, 1), normalized.
-        inv_norm = 1.0 / np.sqrt(np.float32(1.0) + gx * gx + gy * gy)
+        inv_norm = gx * gx
+        inv_norm += np.float32(1.0)
+        np.multiply(gy, gy, out=tmp)
+        inv_norm += tmp
+        np.sqrt(inv_norm, out=inv_norm)
+        np.divide(np.float32(1.0), inv_norm, out=inv_norm)
         sub = (slice(dy_lo - oy_lo, dy_hi - oy_lo), slice(dx_lo - ox_lo, dx_hi - ox_lo))
         gain_d = gain[sub]
-        darkening = height * np.float32(cfg.press_darkening * depth_px / (w / 2.0))
+        darkening = height
+        darkening *= np.float32(cfg.press_darkening * depth_px / (w / 2.0))
         shaded = [np.full(inside.shape, level, dtype=np.float32) for level in self._ambient]
+        ndotl = slope  # reused as scratch: slope is no longer needed
         for k, (light, colour) in enumerate(zip(self._lights, self._led_bgr, strict=True)):
-            ndotl = np.maximum((gx * light[0] + gy * light[1] + light[2]) * inv_norm, np.float32(0.0))
+            np.multiply(gx, light[0], out=ndotl)
+            np.multiply(gy, light[1], out=tmp)
+            ndotl += tmp
+            ndotl += light[2]
+            ndotl *= inv_norm
+            np.maximum(ndotl, np.float32(0.0), out=ndotl)
             ndotl *= self._led_spread[k][dy_lo:dy_hi, dx_lo:dx_hi]
             for ch in range(3):
                 if colour[ch] != 0.0:
-                    shaded[ch] += ndotl * colour[ch]
+                    np.multiply(ndotl, colour[ch], out=tmp)
+                    shaded[ch] += tmp
         for ch in range(3):
-            channels[ch][sub] = shaded[ch] * gain_d - darkening
+            shaded[ch] *= gain_d
+            np.subtract(shaded[ch], darkening, out=channels[ch][sub])
