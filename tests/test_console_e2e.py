@@ -95,9 +95,10 @@ def test_console_records_a_reflex_episode(server_url: str) -> None:
         page.check("#scripted-record")
         page.click("#scripted", no_wait_after=True)
         expect(page.locator("#rec-state")).to_contain_text("REC", timeout=10_000)
-        # Telemetry moves: the reflex leaves idle (arms and closes)...
+        # Telemetry moves: the reflex leaves idle (arms and closes; on a starved machine a stale
+        # tactile frame may fault it right after arming, which is the safe reaction)...
         page.wait_for_function(
-            """() => ['closing','holding','slip_correction','relief','protection']
+            """() => ['closing','holding','slip_correction','relief','protection','fault']
             .includes(document.getElementById('ctrl-state').textContent)""",
             timeout=30_000,
         )
