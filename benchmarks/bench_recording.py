@@ -8,8 +8,7 @@ Measures, for ``--seconds`` of recording (default 60):
 * the same frames through lerobot 0.6.1's own ``add_frame``/``save_episode``/``finalize`` (default
   settings, in the Python 3.12 venv, as a subprocess) and the ratio of the stop-to-durable times.
 
-The 25 Hz loop here is a stand-in thread with absolute deadlines doing ~1 ms of numpy work per tick
-(the shape of the reflex step); swap in ``controller.loop.ControlLoop`` for the real one.
+The 25 Hz loop is the real ``controller.loop.ControlLoop`` running the real reflex with its step log.
 Usage: python benchmarks/bench_recording.py [--seconds 60] [--no-lerobot] [--json out.json]
 """
 
@@ -21,7 +20,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -63,36 +61,38 @@ def streams() -> dict[str, Synthetic]:
 
 
 class LoopProbe:
-    """A 25 Hz thread on absolute deadlines that records the start time of every tick."""
+    """The real 25 Hz ``ControlLoop`` stepping the real reflex (``bench_loop``'s rig: prebuilt grasp
+    metrics, a toy gripper), with its CSV step log on; reports the period deviation of its ticks."""
 
     def __init__(self) -> None:
-        self.starts: list[float] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._work = np.random.default_rng(0).random((240, 320))
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from bench_loop import Rig
 
-    def _run(self) -> None:
-        t0 = time.monotonic()
-        k = 0
-        while not self._stop.is_set():
-            deadline = t0 + k * LOOP_PERIOD_S
-            delay = deadline - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            self.starts.append(time.monotonic())
-            float(np.abs(np.diff(self._work, axis=0)).mean())  # ~1 ms, like a reflex step
-            k += 1
+        from controller.loop import ControlLoop, LoopConfig
+        from controller.reflex import ReflexConfig, ReflexController, ReflexThresholds
+
+        self._dir = Path(tempfile.mkdtemp(prefix="bench_recording_loop_"))
+        rig = Rig(time.monotonic)
+        config = ReflexConfig()
+        self.loop = ControlLoop(
+            LoopConfig(period_s=LOOP_PERIOD_S, ring_size=10_000, log_path=self._dir / "steplog.csv"),
+            ReflexController(config, ReflexThresholds.default(config)),
+            tactile=rig.tactile, intent=rig.intent, gripper=rig.gripper, actuate=rig.actuate,
+        )
 
     def start(self) -> LoopProbe:
-        self._thread.start()
+        self.loop.start()
         return self
 
     def stop(self) -> dict[str, float]:
-        self._stop.set()
-        self._thread.join()
-        periods = np.diff(np.asarray(self.starts))
-        dev = np.abs(periods - LOOP_PERIOD_S)
-        return {"ticks": len(self.starts), "period_dev_p50_ms": float(np.percentile(dev, 50) * 1e3),
+        self.loop.stop()
+        periods = np.asarray([r.period_s for r in self.loop.history()], dtype=float)
+        stats = self.loop.stats
+        self.loop.close()
+        shutil.rmtree(self._dir, ignore_errors=True)
+        dev = np.abs(periods[np.isfinite(periods)] - LOOP_PERIOD_S)
+        return {"ticks": int(stats.ticks), "overruns": int(stats.overruns),
+                "period_dev_p50_ms": float(np.percentile(dev, 50) * 1e3),
                 "period_dev_p99_ms": float(np.percentile(dev, 99) * 1e3),
                 "period_dev_max_ms": float(dev.max() * 1e3)}
 
