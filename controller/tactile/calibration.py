@@ -97,8 +97,10 @@ def calibrate(frames: Sequence[Frame | None], config: TactileConfig, sensor: str
                                f"(p{config.contact_percentile:g} of |d| = {percentile:.1f}) exceeds "
                                f"{config.max_contact_threshold} levels")
 
-    placeholder = SensorNoise(*(NoiseStats(0.0, 0.0, 0.0) for _ in range(5)), contact_threshold=threshold)
-    draft = SensorCalibration(sensor, _frozen(baseline), _frozen(baseline_gray), threshold, placeholder,
+    # The proxies' noise is measured by running the pipeline itself against the new baseline, which
+    # needs a calibration object first: build it with zero noise, then the real one from the result.
+    zero_noise = SensorNoise(*(NoiseStats(0.0, 0.0, 0.0) for _ in range(5)), contact_threshold=threshold)
+    draft = SensorCalibration(sensor, _frozen(baseline), _frozen(baseline_gray), threshold, zero_noise,
                               shape, noise_level, len(images))
     noise = _proxy_noise(draft, images, config)
     if noise.shear_mag_px.p99 > config.max_shear_noise_px:
