@@ -2,42 +2,11 @@
 // Plain JavaScript, no build step. Admins are not blind: every label and the collection mode show here.
 "use strict";
 
-const $ = (id) => document.getElementById(id);
 const TOKEN_KEY = "reflexAdminToken";
-const fromUrl = new URLSearchParams(location.search).get("token");
-if (fromUrl) {
-  localStorage.setItem(TOKEN_KEY, fromUrl);
-  history.replaceState(null, "", location.pathname);
-}
-let token = localStorage.getItem(TOKEN_KEY) || "";
+let token = storedToken(TOKEN_KEY);
 const st = { datasets: [], selected: null, detail: null };
 
-function toast(msg, err) {
-  const el = $("toast");
-  el.textContent = msg;
-  el.className = "show" + (err ? " err" : "");
-  clearTimeout(toast.timer);
-  toast.timer = setTimeout(() => { el.className = ""; }, err ? 6000 : 2000);
-}
-
-class ApiError extends Error {
-  constructor(status, reason) { super(reason); this.status = status; }
-}
-
-async function request(method, path, body) {
-  const headers = {};
-  if (body !== undefined) headers["Content-Type"] = "application/json";
-  if (token) headers["Authorization"] = "Bearer " + token;
-  const res = await fetch("/api" + path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
-  if (!res.ok) {
-    let data = null;
-    try { data = await res.json(); } catch (e) { data = null; }
-    let reason = data && data.detail;
-    if (Array.isArray(reason)) reason = reason.map((d) => (d.loc || []).join(".") + ": " + d.msg).join("; ");
-    throw new ApiError(res.status, reason || res.statusText);
-  }
-  return res;
-}
+function request(method, path, body) { return apiFetch(method, path, body, token); }
 
 async function api(method, path, body) { return (await request(method, path, body)).json(); }
 

@@ -11,17 +11,11 @@
 // longer recording; the server gives each camera's bounds).
 "use strict";
 
-const $ = (id) => document.getElementById(id);
 const TOKEN_KEY = "reflexLabelToken";
 const SPEEDS = [0.25, 0.5, 1, 1.5, 2, 4];
 const DRIFT_FRAMES = 1.5;
 
-const fromUrl = new URLSearchParams(location.search).get("token");
-if (fromUrl) {
-  localStorage.setItem(TOKEN_KEY, fromUrl);
-  history.replaceState(null, "", location.pathname);  // keep the token out of the address bar
-}
-let token = localStorage.getItem(TOKEN_KEY) || "";
+let token = storedToken(TOKEN_KEY);
 
 const st = {
   me: null,
@@ -37,31 +31,10 @@ const st = {
 // Measurements the browser test reads (time to first frame, sync drift).
 window.labelStats = { timing: {}, maxDriftFrames: 0, resyncs: 0, episodesLoaded: 0 };
 
-function toast(msg, err) {
-  const el = $("toast");
-  el.textContent = msg;
-  el.className = "show" + (err ? " err" : "");
-  clearTimeout(toast.timer);
-  toast.timer = setTimeout(() => { el.className = ""; }, err ? 5000 : 1800);
-}
-
-class ApiError extends Error {
-  constructor(status, reason) { super(reason); this.status = status; }
-}
-
+// JSON of the response (null when it has none); errors arrive as ApiError (common.js).
 async function api(method, path, body) {
-  const headers = {};
-  if (body !== undefined) headers["Content-Type"] = "application/json";
-  if (token) headers["Authorization"] = "Bearer " + token;
-  const res = await fetch("/api" + path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
-  let data = null;
-  try { data = await res.json(); } catch (e) { data = null; }
-  if (!res.ok) {
-    let reason = data && data.detail;
-    if (Array.isArray(reason)) reason = reason.map((d) => (d.loc || []).join(".") + ": " + d.msg).join("; ");
-    throw new ApiError(res.status, reason || res.statusText);
-  }
-  return data;
+  const res = await apiFetch(method, path, body, token);
+  try { return await res.json(); } catch (e) { return null; }
 }
 
 // --- sign-in -----------------------------------------------------------------------------------------
