@@ -51,6 +51,13 @@ class Phase(StrEnum):
 CARRY_PHASES = frozenset({Phase.LIFT, Phase.TRANSPORT, Phase.PLACE})
 
 
+PHASE_DURATIONS = (
+    "approach_s", "descend_s", "settle_s", "confirm_hold_s", "lift_s", "transport_s", "place_s",
+    "set_down_s", "retreat_s",
+)
+"""The fields of ``OperatorTiming``: (low, high) ranges in seconds, each drawn once per episode."""
+
+
 @dataclass(frozen=True, slots=True)
 class OperatorView:
     """What the operator can perceive at one instant: the GUI plus what the cameras/eyes show."""
@@ -98,17 +105,7 @@ class OperatorTiming:
     release_timeout_s: float = 4.0
 
     def validate(self) -> None:
-        for name in (
-            "approach_s",
-            "descend_s",
-            "settle_s",
-            "confirm_hold_s",
-            "lift_s",
-            "transport_s",
-            "place_s",
-            "set_down_s",
-            "retreat_s",
-        ):
+        for name in PHASE_DURATIONS:
             lo, hi = getattr(self, name)
             require(0 < lo <= hi, name, "needs 0 < low <= high")
         require(self.grasp_timeout_s > 0, "grasp_timeout_s", "must be > 0")
@@ -432,17 +429,7 @@ class ScriptedOperator:
         cfg, path, timing = self.config, self.config.path, self.config.timing
         self._durations = {
             name: float(rng.uniform(*getattr(timing, name)))
-            for name in (
-                "approach_s",
-                "descend_s",
-                "settle_s",
-                "confirm_hold_s",
-                "lift_s",
-                "transport_s",
-                "place_s",
-                "set_down_s",
-                "retreat_s",
-            )
+            for name in PHASE_DURATIONS
         }
         self.grasp_height_m = float(rng.uniform(*path.grasp_height_m))
         self._aim_across = float(np.clip(rng.normal(0.0, path.aim_across_sd_m), -0.006, 0.006))
