@@ -104,14 +104,14 @@ def test_console_records_a_reflex_episode(server_url: str) -> None:
         )
         # ...and the tactile trace moves: F_n,min leaves zero (contact) while the gripper closes, unless
         # the reflex faulted on a stale tactile frame first (a known live-station problem under CPU
-        # contention, see the issue notes): then the fault must be shown as such.
+        # contention, see the issue notes): then the console must show the fault state.
         page.wait_for_function(
             """() => { const t = document.getElementById('fn-values').textContent.split('/');
             return parseFloat(t[t.length - 1]) > 0.3
-                || document.getElementById('events').textContent.includes('fault:'); }""",
+                || document.getElementById('ctrl-state').textContent === 'fault'; }""",
             timeout=60_000,
         )
-        assert _fn_min(page) > 0.3 or "fault:" in (page.locator("#events").text_content() or "")
+        assert _fn_min(page) > 0.3 or page.locator("#ctrl-state").text_content() == "fault"
         page.screenshot(path=str(ARTIFACTS / "console-grasping.png"))
 
         # The scripted operator finishes, the episode is saved and appears in the list.
