@@ -141,8 +141,10 @@ class _Rig:
         self.processors = (TactileProcessor(left_cal, cfg.tactile), TactileProcessor(right_cal, cfg.tactile))
         # A separate processor instance per worker: TactileProcessor keeps per-stream flow state.
         self.pipeline = DualTactilePipeline(
-            SensorWorker(st.tactile_left, TactileProcessor(left_cal, cfg.tactile), "left"),
-            SensorWorker(st.tactile_right, TactileProcessor(right_cal, cfg.tactile), "right"),
+            SensorWorker(st.tactile_left, TactileProcessor(left_cal, cfg.tactile), "left",
+                         catch_up_processor=TactileProcessor(left_cal, cfg.tactile)),
+            SensorWorker(st.tactile_right, TactileProcessor(right_cal, cfg.tactile), "right",
+                         catch_up_processor=TactileProcessor(right_cal, cfg.tactile)),
         )
         initial = st.follower.read_state()
         self.teleop = Teleoperation(cfg.station.teleop, cfg.station.joint_limits, mode, initial)
@@ -157,7 +159,9 @@ class _Rig:
         self.loop = ControlLoop(
             LoopConfig(period_s=cfg.reflex.period_s, realtime=False, spin_s=0.0, log_path=None),
             self.controller,
-            tactile=self.pipeline.latest,
+            # Half the staleness horizon: a frame period (33 ms) plus a worker delay of up to ~7 ms
+            # passes; beyond that the loop processes the waiting frame itself (acquisition module).
+            tactile=self.pipeline.fresh_provider(st.clock, 0.5 * cfg.reflex.stale_after_s),
             intent=self._intent,
             gripper=self._gripper,
             actuate=self._actuate,
@@ -270,7 +274,7 @@ class StationRuntime:
         self._teleop_thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._started = False
-        self._diff_cache: tuple[tuple[int, int], Frame] | None = None
+        self._diff_cache: tuple[int, Frame] | None = None
 
     # --- lifecycle ----------------------------------------------------------------------------------
 
@@ -543,7 +547,9 @@ class StationRuntime:
         left, right = rig.station.tactile_left.latest_frame(), rig.station.tactile_right.latest_frame()
         if left is None or right is None:
             return None
-        key = (left.seq, right.seq)
+        # Rebuilt once per left frame (30 fps), not on every frame of either side (60 fps): the view
+        # updates at a sensor's rate and the encoder does half the work.
+        key = left.seq
         cached = self._diff_cache
         if cached is not None and cached[0] == key:
             return cached[1]
@@ -556,7 +562,7 @@ class StationRuntime:
         pair = np.hstack(views)
         pad = max(0, (pair.shape[1] * 3 // 4 - pair.shape[0]) // 2)
         image = cv2.copyMakeBorder(pair, pad, pad, 0, 0, cv2.BORDER_CONSTANT, value=(0, 0, 0))
-        out = Frame(image=image, seq=left.seq + right.seq, t_host_s=max(left.t_host_s, right.t_host_s))
+        out = Frame(image=image, seq=left.seq, t_host_s=max(left.t_host_s, right.t_host_s))
         self._diff_cache = (key, out)
         return out
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,12 @@ def _serve(args: argparse.Namespace) -> int:
     from server.app import create_app
 
     app = create_app(settings)
+    # Everything imported so far lives for the whole process: move it out of the collector's reach so
+    # a full collection scans only what the station makes later. Without this a gen-2 collection of
+    # the ~150k import-time objects stops every thread for 100-650 ms on a small machine, which ages
+    # the tactile metrics past the reflex's staleness horizon.
+    gc.collect()
+    gc.freeze()
     print(
         f"Reflex Station console: http://{args.host}:{args.port}/console  (data: {data_dir.resolve()}, "
         f"auth {'on' if args.auth else 'off: loopback local operator'})",

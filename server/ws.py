@@ -74,6 +74,7 @@ def telemetry_sample(
             "contact_area": {"left": left.contact_area, "right": right.contact_area},
             "slip": {"left": bool(left.slip), "right": bool(right.slip)},
             "tactile_error": m.error,
+            "tactile_age_ms": 1e3 * (record.t_s - m.t_s),
             "gripper": {
                 "opening_mm": record.gripper.opening_mm,
                 "effort_nm": record.gripper.effort_nm,

@@ -92,26 +92,29 @@ def test_console_records_a_reflex_episode(server_url: str) -> None:
         )
         page.screenshot(path=str(ARTIFACTS / "console-start.png"))
 
+        # Every controller state the console shows from here on, to check the grasp never faulted.
+        page.evaluate(
+            """() => { const el = document.getElementById('ctrl-state'); window.seenStates = new Set();
+            new MutationObserver(() => window.seenStates.add(el.textContent === 'fault'
+                ? 'fault: ' + document.getElementById('events').textContent : el.textContent))
+            .observe(el, {childList: true, characterData: true, subtree: true}); }"""
+        )
         page.check("#scripted-record")
         page.click("#scripted", no_wait_after=True)
         expect(page.locator("#rec-state")).to_contain_text("REC", timeout=10_000)
-        # Telemetry moves: the reflex leaves idle (arms and closes; on a starved machine a stale
-        # tactile frame may fault it right after arming, which is the safe reaction)...
+        # Telemetry moves: the reflex leaves idle (arms and closes)...
         page.wait_for_function(
-            """() => ['closing','holding','slip_correction','relief','protection','fault']
+            """() => ['closing','holding','slip_correction','relief','protection']
             .includes(document.getElementById('ctrl-state').textContent)""",
             timeout=30_000,
         )
-        # ...and the tactile trace moves: F_n,min leaves zero (contact) while the gripper closes, unless
-        # the reflex faulted on a stale tactile frame first (a known live-station problem under CPU
-        # contention, see the issue notes): then the console must show the fault state.
+        # ...and the tactile trace moves: F_n,min leaves zero (contact) while the gripper closes.
         page.wait_for_function(
             """() => { const t = document.getElementById('fn-values').textContent.split('/');
-            return parseFloat(t[t.length - 1]) > 0.3
-                || document.getElementById('ctrl-state').textContent === 'fault'; }""",
+            return parseFloat(t[t.length - 1]) > 0.3; }""",
             timeout=60_000,
         )
-        assert _fn_min(page) > 0.3 or page.locator("#ctrl-state").text_content() == "fault"
+        assert _fn_min(page) > 0.3
         page.screenshot(path=str(ARTIFACTS / "console-grasping.png"))
 
         # The scripted operator finishes, the episode is saved and appears in the list.
@@ -122,5 +125,7 @@ def test_console_records_a_reflex_episode(server_url: str) -> None:
         expect(row.first).to_contain_text("pick up the cup")
         expect(page.locator("#rec-state")).to_have_text("not recording")
         page.screenshot(path=str(ARTIFACTS / "console-episode-saved.png"))
+        seen = set(page.evaluate("() => [...window.seenStates]"))
+        assert "holding" in seen and not any(state.startswith("fault") for state in seen), seen
         browser.close()
     assert not errors, errors

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 
@@ -43,6 +44,36 @@ def test_realtime_driver_follows_the_injected_wall_clock():
         elapsed = wall[0] - 100.0
     # Simulated time tracks wall time to within one driver tick and one physics step.
     assert station.now_s == pytest.approx(elapsed, abs=0.011 + station.world.dt_s)
+
+
+def test_realtime_driver_pauses_the_world_through_a_host_stall_instead_of_leaping():
+    """A 300 ms host stall (GC, busy CPU) must not age every sensor frame at once: the world advances
+    by at most ``max_catch_up_s`` and the rest of the stall is dropped and counted."""
+    station = SimStation(seed=1)
+    wall = [100.0]
+    ticks = [0]
+    done = threading.Event()
+    steps: list[float] = []
+
+    def clock() -> float:
+        return wall[0]
+
+    def sleep(_s: float) -> None:
+        steps.append(station.now_s)
+        ticks[0] += 1
+        wall[0] += 0.3 if ticks[0] == 20 else 0.005  # one stall of 300 ms among 5 ms ticks
+        if ticks[0] >= 40:
+            done.set()
+            threading.Event().wait(1.0)  # park until stop() (the test reads the counters)
+
+    driver = RealtimeDriver(station, rate=1.0, clock=clock, sleep=sleep)  # the default bound
+    driver.start()
+    assert done.wait(10.0)
+    driver.stop()
+    assert driver.error is None
+    advances = [b - a for a, b in itertools.pairwise(steps)]
+    assert max(advances) <= 0.02 + station.world.dt_s + 1e-9
+    assert driver.dropped_s == pytest.approx(0.3 - 0.02, abs=0.006)
 
 
 def test_sim_tactile_sensor_and_pipeline_give_fn_about_ten_times_newtons():

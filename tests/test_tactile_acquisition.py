@@ -272,3 +272,94 @@ def test_calibrate_from_source_reports_a_failing_camera() -> None:
 def test_worker_rejects_a_non_positive_poll_interval(calibrations: Calibrations, sources: Sources) -> None:
     with pytest.raises(ValueError, match="poll_interval_s"):
         SensorWorker(sources[0], TactileProcessor(calibrations[0], CONFIG), poll_interval_s=0.0)
+
+
+def _catch_up_pipeline(calibrations: Calibrations, sources: Sources,
+                       left_processor: object | None = None) -> DualTactilePipeline:
+    def worker(side: int, processor: object | None) -> SensorWorker:
+        return SensorWorker(sources[side], processor or TactileProcessor(calibrations[side], CONFIG),  # type: ignore[arg-type]
+                            catch_up_processor=TactileProcessor(calibrations[side], CONFIG))
+    return DualTactilePipeline(worker(0, left_processor), worker(1, None))
+
+
+def test_fresh_provider_processes_a_waiting_frame_when_the_worker_is_behind(
+        calibrations: Calibrations, sources: Sources) -> None:
+    """Workers not started = workers stalled: the loop's provider processes the arrived frames."""
+    pipeline = _catch_up_pipeline(calibrations, sources)
+    now = [0.0]
+    provide = pipeline.fresh_provider(lambda: now[0], catch_up_after_s=0.04)
+    first = (sources[0].push(ContactState(normal_force_n=0.3)), sources[1].push(ContactState.no_contact()))
+    now[0] = first[0].t_host_s + 0.01
+    metrics = provide()
+    assert (metrics.left.seq, metrics.right.seq) == (first[0].seq, first[1].seq)
+    assert metrics.left.valid and metrics.left.fn > metrics.right.fn
+    assert pipeline.left.caught_up_count == pipeline.right.caught_up_count == 1
+    # No newer frame: nothing is processed again, whatever the age.
+    now[0] += 1.0
+    assert provide().left.seq == first[0].seq
+    assert pipeline.left.caught_up_count == 1
+    # Fresh enough metrics are used as they are even when a newer frame is waiting.
+    second = sources[0].push(ContactState(normal_force_n=0.3, shear_x_px=2.0))
+    now[0] = first[0].t_host_s + 0.03
+    assert provide().left.seq == first[0].seq
+    now[0] = second.t_host_s + 0.001  # first is now 41 ms old
+    caught = provide().left
+    assert caught.seq == second.seq
+    assert pipeline.left.caught_up_count == 2
+    # The slip change is measured against the frame before (the published one), as the worker would.
+    reference = TactileProcessor(calibrations[0], CONFIG)
+    reference.process(first[0])
+    assert caught.shear_change_px == pytest.approx(reference.process(second).shear_change_px)
+    assert caught.shear_change_px > 0.0
+
+
+def test_fresh_provider_without_a_catch_up_processor_is_latest(pipeline: DualTactilePipeline,
+                                                               sources: Sources) -> None:
+    frame = sources[0].push(ContactState(normal_force_n=0.3))
+    metrics = pipeline.fresh_provider(lambda: frame.t_host_s + 1.0, 0.04)()
+    assert "no frame yet" in (metrics.left.error or "")
+
+
+class GatedProcessor:
+    """A processor that blocks inside ``process`` until released (a worker stalled mid-frame)."""
+
+    def __init__(self, inner: TactileProcessor) -> None:
+        self.inner = inner
+        self.sensor = inner.sensor
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def process(self, frame: Frame | None) -> SideMetrics:
+        self.entered.set()
+        self.release.wait(30.0)
+        return self.inner.process(frame)
+
+
+def test_catch_up_never_waits_for_a_worker_stalled_mid_frame(calibrations: Calibrations,
+                                                             sources: Sources) -> None:
+    gated = GatedProcessor(TactileProcessor(calibrations[0], CONFIG))
+    pipeline = _catch_up_pipeline(calibrations, sources, left_processor=gated)
+    worker = pipeline.left
+    frame = sources[0].push(ContactState(normal_force_n=0.3))
+    worker.start()
+    try:
+        assert gated.entered.wait(WAIT_S)
+        t0 = time.monotonic()
+        metrics = worker.latest_within(frame.t_host_s + 1.0, 0.04)
+        assert time.monotonic() - t0 < 2.0
+        assert metrics.valid and metrics.seq == frame.seq and metrics.fn > 0.0
+        assert worker.caught_up_count == 1
+        gated.release.set()
+        assert _wait_until(lambda: worker.processed_count == 1)
+        assert worker.latest() == metrics  # the worker's late result for the same frame is not newer
+        # An older frame's late result never replaces a newer one either.
+        newer = sources[0].push(ContactState(normal_force_n=0.2))
+        assert _wait_until(lambda: worker.latest().seq == newer.seq)
+    finally:
+        gated.release.set()
+        worker.stop()
+
+
+def test_fresh_provider_rejects_a_non_positive_catch_up_age(pipeline: DualTactilePipeline) -> None:
+    with pytest.raises(ValueError, match="catch_up_after_s"):
+        pipeline.fresh_provider(time.monotonic, 0.0)

@@ -187,8 +187,11 @@ class SimStation:
 class RealtimeDriver:
     """Advances a ``SimStation`` with the wall clock on a background thread (live station).
 
-    ``rate`` scales simulated time against the wall clock (1.0 = real time). The thread catches up in
-    bounded chunks so a stalled host cannot make it spin forever on a huge backlog.
+    ``rate`` scales simulated time against the wall clock (1.0 = real time). When the host stalls (a
+    garbage collection, a busy CPU) the world catches up by at most ``max_catch_up_s`` and drops the
+    rest (counted in ``dropped_s``): the simulated world pauses rather than leaps. A leap would age
+    every tactile frame at once by the stall — no real sensor does that — and fault the reflex on a
+    stale frame that only the simulator made stale. The default is half a 25 Hz control period.
     """
 
     def __init__(
@@ -198,7 +201,7 @@ class RealtimeDriver:
         tick_s: float = 0.002,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
-        max_catch_up_s: float = 0.25,
+        max_catch_up_s: float = 0.02,
     ) -> None:
         if rate <= 0 or tick_s <= 0 or max_catch_up_s <= 0:
             raise ValueError("rate, tick_s and max_catch_up_s must be > 0")

@@ -9,6 +9,13 @@ right metrics are computed in parallel; calibration happens before streaming sta
   processing) is published as a failed ``SideMetrics`` carrying the error text, so the controller
   sees it and faults; the thread keeps running and recovers if frames become good again.
 * ``DualTactilePipeline``: both workers; ``latest()`` never blocks on a camera read.
+  ``fresh_provider(clock, catch_up_after_s)`` is what the live control loop reads: the workers'
+  latest metrics, except that a side whose metrics are older than ``catch_up_after_s`` while a newer
+  frame has arrived is processed on the caller's thread first, with that worker's second
+  (catch-up) processor. On a shared host a worker thread can be descheduled for tens of
+  milliseconds, also in the middle of a frame; without the catch-up such a stall ages the metrics
+  past the reflex's staleness horizon and faults the grasp although a fresh frame was there. The
+  catch-up shares no state with the worker, so it never waits for it.
 * ``DualTactileProcessor``: synchronous, deterministic two-sided processing (simulator, benchmark):
   the right side runs on a helper thread while the caller processes the left; OpenCV releases the
   GIL, so the two sides really overlap.
@@ -46,14 +53,19 @@ class SensorWorker:
     """Background thread: polls ``source``, processes each new frame, keeps the latest metrics."""
 
     def __init__(self, source: FrameSource, processor: TactileProcessor, name: str | None = None,
-                 poll_interval_s: float = 0.002) -> None:
+                 poll_interval_s: float = 0.002,
+                 catch_up_processor: TactileProcessor | None = None) -> None:
+        """``catch_up_processor`` (same calibration, its own instance) enables ``latest_within``'s
+        catch-up; without one ``latest_within`` is ``latest``."""
         if poll_interval_s <= 0.0:
             raise ValueError("poll_interval_s must be positive")
         self.name = name or processor.sensor
         self._source = source
         self._processor = processor
         self._poll_interval_s = poll_interval_s
+        self._catch_up_processor = catch_up_processor
         self._lock = threading.Lock()
+        self._caught_up = 0
         self._latest = SideMetrics.failed(f"{self.name}: no frame yet")
         self._processed = 0
         self._errors = 0
@@ -92,17 +104,50 @@ class SensorWorker:
         with self._lock:
             return self._errors
 
+    @property
+    def caught_up_count(self) -> int:
+        """Frames processed by ``latest_within`` on the caller's thread because the worker was behind."""
+        with self._lock:
+            return self._caught_up
+
+    def latest_within(self, now_s: float, max_age_s: float) -> SideMetrics:
+        """The latest metrics; if they are older than ``max_age_s`` at ``now_s`` and a newer frame has
+        arrived, that frame is processed here first by the catch-up processor (the worker is never
+        waited for: it may be stalled in the middle of a frame)."""
+        latest = self.latest()
+        catch_up = self._catch_up_processor
+        if catch_up is None or (latest.valid and now_s - latest.t_s <= max_age_s):
+            return latest
+        try:
+            frame = self._source.latest_frame()
+        except Exception as exc:  # reported as the worker would: the controller sees it and faults
+            self._publish(SideMetrics.failed(f"{self.name}: frame source failed: "
+                                             f"{type(exc).__name__}: {exc}"),
+                          processed=False, error=True)
+            return self.latest()
+        if frame is None or frame.seq <= latest.seq:
+            return latest
+        catch_up.continue_from(latest)
+        metrics = _process_safely(catch_up, frame)
+        self._publish(metrics, processed=False, error=not metrics.valid, caught_up=True)
+        return self.latest()
+
     def latest(self) -> SideMetrics:
         """The most recent metrics (failed with "no frame yet" before the first frame); never waits
         for the camera, only for the instant the worker swaps in a new result."""
         with self._lock:
             return self._latest
 
-    def _publish(self, metrics: SideMetrics, *, processed: bool, error: bool) -> None:
+    def _publish(self, metrics: SideMetrics, *, processed: bool, error: bool,
+                 caught_up: bool = False) -> None:
         with self._lock:
-            self._latest = metrics
+            # A frame's result never replaces a newer frame's (the worker may finish a frame after
+            # the catch-up processed a later one); failures without a frame always show.
+            if metrics.seq < 0 or metrics.seq > self._latest.seq or self._latest.seq < 0:
+                self._latest = metrics
             self._processed += int(processed)
             self._errors += int(error)
+            self._caught_up += int(caught_up)
 
     def _run(self) -> None:
         try:
@@ -157,6 +202,20 @@ class DualTactilePipeline:
 
     def latest(self) -> TactileMetrics:
         return TactileMetrics(self.left.latest(), self.right.latest())
+
+    def fresh_provider(self, clock: Callable[[], float],
+                       catch_up_after_s: float) -> Callable[[], TactileMetrics]:
+        """A ``tactile()`` provider for the control loop: ``latest()`` with the catch-up of
+        ``SensorWorker.latest_within`` on each side (``clock`` is the frames' time base)."""
+        if catch_up_after_s <= 0.0:
+            raise ValueError("catch_up_after_s must be positive")
+
+        def provide() -> TactileMetrics:
+            now_s = clock()
+            return TactileMetrics(self.left.latest_within(now_s, catch_up_after_s),
+                                  self.right.latest_within(now_s, catch_up_after_s))
+
+        return provide
 
     def __enter__(self) -> DualTactilePipeline:
         self.start()

@@ -143,6 +143,12 @@ class TactileProcessor:
         """Forget the previous shear (e.g. after a stream restart)."""
         self._prev_shear = None
 
+    def continue_from(self, previous: SideMetrics) -> None:
+        """Take ``previous`` (another processor's latest result on the same stream) as the frame
+        before the next one, so its slip change is measured against it."""
+        in_contact = previous.valid and previous.contact_area > 0.0
+        self._prev_shear = (previous.shear_x_px, previous.shear_y_px) if in_contact else None
+
     def process(self, frame: Frame | None) -> SideMetrics:
         """Proxies of ``frame``; an unusable frame gives ``SideMetrics.failed`` (never raises)."""
         problem = frame_problem(frame, self._shape)
