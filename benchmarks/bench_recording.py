@@ -2,7 +2,9 @@
 
 Measures, for ``--seconds`` of recording (default 60):
 * refused (dropped) frames — target 0;
-* the 25 Hz loop's period deviation p99 while recording vs. the same loop alone — target unchanged;
+* the 25 Hz loop's period deviation p99 and late ticks while recording vs. the same loop alone before
+  and after (same producer work in every window) — target unchanged; a bare pacing process in the
+  same windows shows how late the OS / hypervisor alone made deadlines;
 * ``add_frame`` call time (the producer never waits on the encoder);
 * stop → durable episode (``save_episode``) — target <= 1 s;
 * the same frames through lerobot 0.6.1's own ``add_frame``/``save_episode``/``finalize`` (default
@@ -62,7 +64,8 @@ def streams() -> dict[str, Synthetic]:
 
 class LoopProbe:
     """The real 25 Hz ``ControlLoop`` stepping the real reflex (``bench_loop``'s rig: prebuilt grasp
-    metrics, a toy gripper), with its CSV step log on; reports the period deviation of its ticks."""
+    metrics, a toy gripper) with its CSV step log on, for the whole run; ``window`` summarizes the
+    ticks that started between two instants."""
 
     def __init__(self) -> None:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -75,26 +78,41 @@ class LoopProbe:
         rig = Rig(time.monotonic)
         config = ReflexConfig()
         self.loop = ControlLoop(
-            LoopConfig(period_s=LOOP_PERIOD_S, ring_size=10_000, log_path=self._dir / "steplog.csv"),
+            LoopConfig(period_s=LOOP_PERIOD_S, ring_size=100_000, log_path=self._dir / "steplog.csv"),
             ReflexController(config, ReflexThresholds.default(config)),
             tactile=rig.tactile, intent=rig.intent, gripper=rig.gripper, actuate=rig.actuate,
         )
+        self.records: list = []
 
     def start(self) -> LoopProbe:
         self.loop.start()
         return self
 
-    def stop(self) -> dict[str, float]:
+    def stop(self) -> None:
         self.loop.stop()
-        periods = np.asarray([r.period_s for r in self.loop.history()], dtype=float)
-        stats = self.loop.stats
+        self.records = self.loop.history()
         self.loop.close()
         shutil.rmtree(self._dir, ignore_errors=True)
-        dev = np.abs(periods[np.isfinite(periods)] - LOOP_PERIOD_S)
-        return {"ticks": int(stats.ticks), "overruns": int(stats.overruns),
-                "period_dev_p50_ms": float(np.percentile(dev, 50) * 1e3),
-                "period_dev_p99_ms": float(np.percentile(dev, 99) * 1e3),
-                "period_dev_max_ms": float(dev.max() * 1e3)}
+
+    def window(self, t0: float, t1: float) -> dict[str, float]:
+        ticks = [r for r in self.records if t0 <= r.tick_start_s < t1]
+        periods = np.asarray([r.period_s for r in ticks], dtype=float)
+        dev = np.abs(periods[np.isfinite(periods)] - LOOP_PERIOD_S) * 1e3
+        late = np.asarray([r.tick_start_s - r.deadline_s for r in ticks]) * 1e3
+        overruns = ticks[-1].overruns - ticks[0].overruns if ticks else 0
+        return {"ticks": len(ticks), "overruns": int(overruns), "late_over_2ms": int((late > 2.0).sum()),
+                "period_dev_p50_ms": float(np.percentile(dev, 50)),
+                "period_dev_p99_ms": float(np.percentile(dev, 99)),
+                "period_dev_max_ms": float(dev.max())}
+
+
+def reference_window(lateness: np.ndarray | None, t0: float, t1: float) -> dict[str, float] | None:
+    """The platform reference pacer's deadlines in [t0, t1): how often the bare OS/VM was late."""
+    if lateness is None:
+        return None
+    late = lateness[(lateness[:, 0] >= t0) & (lateness[:, 0] < t1), 1] * 1e3
+    return {"deadlines": int(late.size), "late_over_2ms": int((late > 2.0).sum()),
+            "lateness_p99_ms": float(np.percentile(late, 99)) if late.size else float("nan")}
 
 
 def station_frame(i: int, images: dict[str, np.ndarray]) -> dict:
@@ -112,42 +130,74 @@ def station_frame(i: int, images: dict[str, np.ndarray]) -> dict:
 
 
 def run_ours(seconds: float, root: Path) -> dict:
+    """Loop alone (seconds/2) → recording (seconds) → loop alone (seconds/2), one loop throughout.
+
+    The producer builds the same 30 fps frames in every window and hands them to the writer only
+    while recording, so the difference between the windows is the recorder's alone. A bare pacing
+    process (``bench_loop.reference_pacer``) runs through all three windows and shows how often the
+    OS / hypervisor alone made a deadline late in each.
+    """
+    import multiprocessing as mp
+
+    from bench_loop import reference_pacer
+
     from storage.features import reflex_state_names, station_features
     from storage.writer import DatasetWriter
 
     gen = streams()
-    n = int(seconds * FPS)
-    probe = LoopProbe().start()
-    time.sleep(min(10.0, seconds / 3))
-    baseline = probe.stop()
-
+    probe = LoopProbe()
+    ctx = mp.get_context("spawn")
+    ref_recv, ref_send = ctx.Pipe(duplex=False)
+    total_s = 2.0 * seconds + 1.0
+    reference = ctx.Process(target=reference_pacer, args=(total_s, LOOP_PERIOD_S, 0.002, True, ref_send),
+                            daemon=True)
+    reference.start()
+    probe.start()
     writer = DatasetWriter(root, station_features(), enums={"reflex.state": reflex_state_names()})
-    probe = LoopProbe().start()
+    add_s: list[float] = []
+    refused = 0
+    frame_index = 0
+
+    def produce(window_s: float, record: bool) -> tuple[float, float]:
+        nonlocal refused, frame_index
+        t0 = time.monotonic()
+        for i in range(int(window_s * FPS)):
+            delay = t0 + i / FPS - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            frame = station_frame(frame_index, {c: g.frame(frame_index) for c, g in gen.items()})
+            frame_index += 1
+            if record:
+                a = time.perf_counter()
+                refused += not writer.add_frame(frame).accepted
+                add_s.append(time.perf_counter() - a)
+        return t0, time.monotonic()
+
+    time.sleep(0.5)
+    before = produce(seconds / 2, False)
     writer.start_episode("benchmark")
-    add_s, refused = [], 0
-    t0 = time.monotonic()
-    for i in range(n):
-        delay = t0 + i / FPS - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-        frame = station_frame(i, {c: g.frame(i) for c, g in gen.items()})
-        a = time.perf_counter()
-        refused += not writer.add_frame(frame).accepted
-        add_s.append(time.perf_counter() - a)
-    record_wall = time.monotonic() - t0
+    frame_index = 0
+    recording = produce(seconds, True)
+    n = len(add_s)
     stop = time.perf_counter()
     report = writer.save_episode()
     durable_s = time.perf_counter() - stop
-    recording = probe.stop()
+    after = produce(seconds / 2, False)
+    probe.stop()
     writer.close()
+    lateness = np.array(ref_recv.recv()).reshape(-1, 2) if ref_recv.poll(2.0 * seconds + 30.0) else None
+    reference.join(5.0)
     add = np.asarray(add_s) * 1e3
     size = sum(p.stat().st_size for p in root.rglob("*.mp4"))
+    windows = {"loop_alone_before": before, "loop_recording": recording, "loop_alone_after": after}
     return {"frames_offered": n, "frames_saved": report.length, "refused_frames": refused,
             "report_refused_frames": report.refused_frames, "max_queue_depth": report.max_queue_depth,
-            "record_wall_s": record_wall, "stop_to_durable_s": durable_s,
+            "record_wall_s": recording[1] - recording[0], "stop_to_durable_s": durable_s,
             "add_frame_ms_p50": float(np.percentile(add, 50)),
             "add_frame_ms_p99": float(np.percentile(add, 99)),
-            "add_frame_ms_max": float(add.max()), "loop_alone": baseline, "loop_recording": recording,
+            "add_frame_ms_max": float(add.max()),
+            **{name: {"loop": probe.window(*span), "platform_reference": reference_window(lateness, *span)}
+               for name, span in windows.items()},
             "video_mb": size / 1e6}
 
 
