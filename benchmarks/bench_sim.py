@@ -28,7 +28,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controller.sim.episode import EpisodeConfig, EpisodeRunner
-from controller.sim.station import SimStation
+from controller.sim.render_process import ALL_STREAMS, CAMERAS_ONLY, RenderProcess
+from controller.sim.station import SimStation, StationHardware
 from controller.tactile import TactileProcessor
 from controller.types import ControlMode
 
@@ -38,9 +39,10 @@ class _Timer:
         self.seconds = 0.0
 
 
-def closed_loop(mode: ControlMode, seed: int, hardware=None):
+def closed_loop(mode: ControlMode, seed: int, hardware=None, renderer=None):
     """One full episode; returns (result, commands, pipeline seconds, the station hardware)."""
-    runner = EpisodeRunner(EpisodeConfig(mode=mode, seed=seed, render_images=True), hardware=hardware)
+    runner = EpisodeRunner(EpisodeConfig(mode=mode, seed=seed, render_images=True), hardware=hardware,
+                           renderer=renderer)
     follower = runner.station.follower
     commands: list[tuple[float, str, tuple]] = []
     clock = runner.station.clock
@@ -76,13 +78,15 @@ def closed_loop(mode: ControlMode, seed: int, hardware=None):
 
 
 def simulator_only(
-    seed: int, commands, duration_s: float, start_s: float, hardware=None
+    seed: int, commands, duration_s: float, start_s: float, hardware=None, renderer=None
 ) -> tuple[float, float, int]:
     """Replay ``commands`` into a fresh station, reading every stream at its frame rate."""
     station = SimStation(seed=seed, hardware=hardware)
     station.connect_all()
     station.follower.enable()
     station.advance_to(start_s)
+    if renderer is not None:
+        station.render_ahead(renderer)
     streams = station.streams
     next_read = [s.phase_s + s.latency_s for s in streams]
     wall0 = time.perf_counter()
@@ -116,36 +120,12 @@ def simulator_only(
     return time.perf_counter() - wall0, time.process_time() - cpu0, frames
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--mode", choices=("reflex", "manual"), default="reflex")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--cv-threads", type=int, default=1, help="cv2.setNumThreads (0: OpenCV's default)")
-    args = parser.parse_args(argv)
-    if args.cv_threads > 0:
-        import cv2
-
-        cv2.setNumThreads(args.cv_threads)
-    mode = ControlMode(args.mode)
-    best_loop = best_sim = None
-    hardware = None
-    for _ in range(max(1, args.repeat)):
-        result, commands, pipeline_s, hardware, loop_cpu = closed_loop(mode, args.seed, hardware)
-        sim_start = min(t for t, _, _ in commands)
-        span = result.duration_s - sim_start
-        sim_wall, sim_cpu, frames = simulator_only(args.seed, commands, span, sim_start, hardware)
-        if best_loop is None or result.wall_s < best_loop[0].wall_s:
-            best_loop = (result, pipeline_s, loop_cpu)
-        if best_sim is None or sim_wall < best_sim[0]:
-            best_sim = (sim_wall, frames, span, sim_cpu)
-    assert best_loop is not None and best_sim is not None
+def report(label: str, mode: str, seed: int, best_loop, best_sim) -> None:
     result, pipeline_s, loop_cpu = best_loop
     sim_wall, frames, sim_span, sim_cpu = best_sim
+    print(f"== images rendered {label}")
     print(
-        f"episode: {args.mode}, seed {args.seed}, {result.outcome.label.value}, "
+        f"episode: {mode}, seed {seed}, {result.outcome.label.value}, "
         f"{result.duration_s:.2f} s simulated, {result.frames} frames at 30 Hz"
     )
     print(
@@ -162,6 +142,44 @@ def main(argv: list[str] | None = None) -> int:
         f"{sim_span:.2f} s -> {sim_span / sim_wall:.1f}x real time"
     )
     print(f"  CPU time of this process: {sim_cpu:.3f} s -> {sim_span / sim_cpu:.1f}x")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--mode", choices=("reflex", "manual"), default="reflex")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--cv-threads", type=int, default=1, help="cv2.setNumThreads (0: OpenCV's default)")
+    args = parser.parse_args(argv)
+    if args.cv_threads > 0:
+        import cv2
+
+        cv2.setNumThreads(args.cv_threads)
+    mode = ControlMode(args.mode)
+    hardware = StationHardware()
+    with (RenderProcess(hardware.config, ALL_STREAMS) as all_streams,
+          RenderProcess(hardware.config, CAMERAS_ONLY) as cameras):
+        for renderer in (all_streams, cameras):  # warm-up: each worker builds its renderers
+            closed_loop(mode, args.seed, hardware, renderer)
+        for label, process in (("in this process", None),
+                               ("in a render process: all four streams", all_streams),
+                               ("in a render process: the two RGB cameras", cameras)):
+            best_loop = best_sim = None
+            for _ in range(max(1, args.repeat)):
+                result, commands, pipeline_s, hardware, loop_cpu = closed_loop(mode, args.seed, hardware,
+                                                                               process)
+                sim_start = min(t for t, _, _ in commands)
+                span = result.duration_s - sim_start
+                sim_wall, sim_cpu, frames = simulator_only(args.seed, commands, span, sim_start, hardware,
+                                                           process)
+                if best_loop is None or result.wall_s < best_loop[0].wall_s:
+                    best_loop = (result, pipeline_s, loop_cpu)
+                if best_sim is None or sim_wall < best_sim[0]:
+                    best_sim = (sim_wall, frames, span, sim_cpu)
+            assert best_loop is not None and best_sim is not None
+            report(label, args.mode, args.seed, best_loop, best_sim)
     return 0
 
 

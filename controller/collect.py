@@ -22,8 +22,10 @@ cannot be written) print one line on stderr and exit with status 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -57,6 +59,9 @@ class CollectOptions:
     dataset: str | None = None
     db: str | None = None
     tactile_video: bool = True
+    render_process: bool = True
+    """Draw the images in a second process (``controller.sim.render_process``) when the machine has
+    two or more cores: same frames, less wall time."""
 
     @property
     def dataset_name(self) -> str:
@@ -129,6 +134,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--db", default=None, metavar="URL", help="index database URL (default sqlite:///DIR/index.sqlite)"
+    )
+    parser.add_argument(
+        "--no-render-process",
+        dest="render_process",
+        action="store_false",
+        help="draw the images in this process instead of a second one (same frames, slower on 2+ cores)",
     )
     parser.add_argument(
         "--no-tactile-video",
@@ -252,18 +263,27 @@ def collect_episodes(
     _print_header(stream)
     results = []
     hardware = None
-    for i in range(options.episodes):
-        config = EpisodeConfig(
-            mode=mode, seed=options.seed + i, object_name=options.object_name, disturbance=options.disturbance
-        )
-        runner = EpisodeRunner(config, hardware=hardware)
-        sink = recorder(i, runner) if recorder is not None else None
-        result = runner.run(sink)
-        if sink is not None:
-            sink.close(result)
-        hardware = runner.hardware
-        results.append(result)
-        _print_row(i, result, stream)
+    with contextlib.ExitStack() as stack:
+        renderer = None
+        if options.render_process and (os.cpu_count() or 1) >= 2:
+            from controller.sim.render_process import RenderProcess
+            from controller.station_config import StationConfig
+
+            renderer = stack.enter_context(RenderProcess(StationConfig()))
+            renderer.prepare(options.object_name)  # builds while this process calibrates
+        for i in range(options.episodes):
+            config = EpisodeConfig(
+                mode=mode, seed=options.seed + i, object_name=options.object_name,
+                disturbance=options.disturbance,
+            )
+            runner = EpisodeRunner(config, hardware=hardware, renderer=renderer)
+            sink = recorder(i, runner) if recorder is not None else None
+            result = runner.run(sink)
+            if sink is not None:
+                sink.close(result)
+            hardware = runner.hardware
+            results.append(result)
+            _print_row(i, result, stream)
     summary = summarize(results)
     counts = summary["counts"]
     print(
@@ -345,6 +365,7 @@ def run(args: argparse.Namespace, stream: TextIO | None = None, errors: TextIO |
         getattr(args, "dataset", None),
         getattr(args, "db", None),
         getattr(args, "tactile_video", True),
+        getattr(args, "render_process", True),
     )
     problem = _check_out(options.out)
     if problem is not None:

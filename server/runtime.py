@@ -133,6 +133,8 @@ class _Rig:
         self.scenario = sample_scenario(seed, object_name, disturbance)
         self.station = SimStation(cfg.station, self.scenario, seed=seed)
         st = self.station
+        for mount in ("front", "wrist"):  # now, not on the first video frame (maybe mid-grasp)
+            st.hardware.scene(mount, self.scenario.cup)
         st.connect_all()
         st.follower.enable()
         st.follower.command_gripper(cfg.station.gripper_limits.opening_max_mm, cfg.reflex.effort_nm)

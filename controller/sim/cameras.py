@@ -422,13 +422,15 @@ class SceneRenderer:
             p = _pts(uv)
             cv2.line(image, tuple(p[0]), tuple(p[1]), self._stick_bgr, 5, cv2.LINE_AA, _SHIFT)
 
-    def render(self, snap: WorldSnapshot, frame_seed: int) -> np.ndarray:
-        """One noisy BGR frame of ``snap``; ``frame_seed`` picks the noise window (reproducible)."""
+    def render(self, snap: WorldSnapshot, frame_seed: int, out: np.ndarray | None = None) -> np.ndarray:
+        """One noisy BGR frame of ``snap``; ``frame_seed`` picks the noise window (reproducible). Drawn
+        into ``out`` (HxWx3 uint8) when given."""
         proj = self._projector(snap)
+        shape = (self.config.height, self.config.width, 3)
+        image = np.empty(shape, dtype=np.uint8) if out is None else out
         if self._front is not None:
-            image = self._static_front(snap.place_target_m).copy()
+            np.copyto(image, self._static_front(snap.place_target_m))
         else:
-            image = np.empty((self.config.height, self.config.width, 3), dtype=np.uint8)
             self._draw_table(image, proj, snap.place_target_m, near=(snap.tcp_m[0], snap.tcp_m[1]))
         # Painter's order: the cup and the arm are ordered by their depth from the camera.
         depths = proj.cam(np.array([snap.cup_bottom_m, snap.tcp_m]))[:, 2]

@@ -182,10 +182,20 @@ class _Exposure:
     t_arrival_s: float
     payload: Any
     image: np.ndarray | None = None
+    result: Callable[[], np.ndarray] | None = None
+    """Waits for the frame rendered elsewhere (``render_ahead``)."""
+
+
+RenderAhead = Callable[[Any, int], Callable[[], np.ndarray]]
+"""``submit(payload, seq)`` starts rendering a frame elsewhere and returns ``result()``."""
 
 
 class FrameStream(_Connectable):
-    """Frames exposed at ``phase_s + k / fps``, arriving ``latency_s`` later, rendered on first read."""
+    """Frames exposed at ``phase_s + k / fps``, arriving ``latency_s`` later, rendered on first read.
+
+    With ``render_ahead(submit)`` every exposure is handed to ``submit`` as it is taken (a render
+    process, ``controller.sim.render_process``), and a read waits for that frame instead of drawing it.
+    """
 
     def __init__(
         self,
@@ -209,21 +219,32 @@ class FrameStream(_Connectable):
         """Exposure time of the next frame (kept as a plain attribute: checked after every physics step)."""
         self._pending: deque[_Exposure] = deque(maxlen=max(4, math.ceil(latency_s * fps) + 3))
         self._render_lock = threading.Lock()
+        self._render_ahead: RenderAhead | None = None
         self.rendered = 0
+
+    def render_ahead(self, submit: RenderAhead | None) -> None:
+        """Hand each exposure taken from now on to ``submit`` (None: render on first read)."""
+        self._render_ahead = submit
 
     def expose(self, now_s: float) -> None:
         """Called by the station after each physics step: take every exposure that is due."""
         while self.next_capture_s <= now_s + 1e-12:
             t = self.next_capture_s
-            self._pending.append(_Exposure(self._next_index, t, t + self.latency_s, self._capture()))
+            exposure = _Exposure(self._next_index, t, t + self.latency_s, self._capture())
+            if self._render_ahead is not None:
+                exposure.result = self._render_ahead(exposure.payload, exposure.seq)
+            self._pending.append(exposure)
             self._next_index += 1
             self.next_capture_s = self.phase_s + self._next_index * self.period_s
 
     def _frame(self, exposure: _Exposure) -> Frame:
         with self._render_lock:
             if exposure.image is None:
-                exposure.image = self._render(exposure.payload, exposure.seq)
-                exposure.image.flags.writeable = False
+                if exposure.result is not None:
+                    exposure.image = exposure.result()
+                else:
+                    exposure.image = self._render(exposure.payload, exposure.seq)
+                    exposure.image.flags.writeable = False
                 self.rendered += 1
         return Frame(image=exposure.image, seq=exposure.seq, t_host_s=exposure.t_arrival_s)
 
@@ -327,7 +348,8 @@ class CachedGelRenderer:
         self.cache_hits = 0
         self.renders = 0
 
-    def render(self, state: ContactState, frame_seed: int) -> np.ndarray:
+    def render(self, state: ContactState, frame_seed: int, out: np.ndarray | None = None) -> np.ndarray:
+        """The frame of ``state``; drawn into ``out`` (HxWx3 uint8) when given."""
         key = quantize_contact(state)
         with self._lock:
             clean = self._cache.get(key)
@@ -341,13 +363,16 @@ class CachedGelRenderer:
                 self._cache.move_to_end(key)
                 self.cache_hits += 1
         if self.config.noise_sigma <= 0.0:
-            return clean.copy()
+            if out is None:
+                return clean.copy()
+            np.copyto(out, clean)
+            return out
         mixed = (frame_seed * 2654435761 + 0x85EBCA6B) & 0xFFFFFFFF
         k = mixed % self._BANK
         dy = (mixed >> 8) % (self._PAD + 1)
         h = self.config.height
         # The first add writes the new frame (no separate copy of the cached shading).
-        image = cv2.add(clean, self._noise_pos[k, dy : dy + h])
+        image = cv2.add(clean, self._noise_pos[k, dy : dy + h], dst=out)
         cv2.subtract(image, self._noise_neg[k, dy : dy + h], dst=image)
         return image
 

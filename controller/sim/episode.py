@@ -41,8 +41,9 @@ from controller.sim.outcome import (
     judge_outcome,
     tactile_regime,
 )
+from controller.sim.render_process import RenderProcess
 from controller.sim.scenario import sample_scenario
-from controller.sim.station import SimStation, StationHardware
+from controller.sim.station import STREAMS, SimStation, StationHardware
 from controller.sim.world import CupMode
 from controller.station_config import StationConfig
 from controller.tactile import TactileConfig, TactileProcessor, calibrate
@@ -159,10 +160,12 @@ class EpisodeRunner:
         config: EpisodeConfig,
         wall_clock: Callable[[], float] = time.perf_counter,
         hardware: StationHardware | None = None,
+        renderer: RenderProcess | None = None,
     ) -> None:
         """``hardware``: the simulated sensors of an earlier episode on the same station config; its
         renderers and tactile calibration are reused (the calibration phase still elapses, so the
-        episode's timeline and frames are unchanged)."""
+        episode's timeline and frames are unchanged). ``renderer``: a render process for this
+        station config that draws the images while this process steps the episode (same frames)."""
         validate_tree(config)
         self.config = config
         self.hardware = hardware or StationHardware(config.station)
@@ -170,6 +173,7 @@ class EpisodeRunner:
         self.scenario = sample_scenario(config.seed, config.object_name, config.disturbance)
         self.station = SimStation(config.station, self.scenario, seed=config.seed, hardware=self.hardware)
         self.result: EpisodeResult | None = None
+        self._renderer = renderer
         self._used = False
 
     # --- set-up ------------------------------------------------------------------------------------
@@ -231,11 +235,31 @@ class EpisodeRunner:
         cfg = self.config
         wall0 = self._wall()
         st = self.station
-        world = st.world
         st.connect_all()
         st.follower.enable()
         st.follower.command_gripper(st.config.gripper_limits.opening_max_mm, cfg.reflex.effort_nm)
         left_proc, right_proc, thresholds = self._calibrate()
+        if self._renderer is None:
+            yield from self._calibrated_frames(left_proc, right_proc, thresholds, wall0)
+            return
+        # Every frame of these streams is read from here on: render each as it is exposed.
+        streams = STREAMS if cfg.render_images else ("tactile_left", "tactile_right")
+        st.render_ahead(self._renderer, streams)
+        try:
+            yield from self._calibrated_frames(left_proc, right_proc, thresholds, wall0)
+        finally:
+            st.render_ahead(None, streams)
+
+    def _calibrated_frames(
+        self,
+        left_proc: TactileProcessor,
+        right_proc: TactileProcessor,
+        thresholds: ReflexThresholds,
+        wall0: float,
+    ) -> Iterator[FrameRecord]:
+        cfg = self.config
+        st = self.station
+        world = st.world
         sensors = {"left": st.tactile_left, "right": st.tactile_right}
         procs = {"left": left_proc, "right": right_proc}
         latest: dict[str, SideMetrics] = {side: SideMetrics.failed("no frame yet") for side in sensors}

@@ -17,6 +17,8 @@ import threading
 import time
 from collections.abc import Callable
 
+import numpy as np
+
 from controller.config_loader import validate_tree
 from controller.sim.cameras import SceneRenderer
 from controller.sim.cup import CupModel
@@ -28,10 +30,17 @@ from controller.sim.devices import (
     contact_state,
     unavailable_backend,
 )
+from controller.sim.render_process import RenderProcess
 from controller.sim.scenario import Scenario, sample_scenario
 from controller.sim.world import SimWorld, WorldSnapshot
 from controller.station_config import StationConfig
 from controller.tactile import SensorCalibration
+
+STREAMS = ("front_camera", "wrist_camera", "tactile_left", "tactile_right")
+"""The simulated station's image streams, by device name."""
+StreamRenderer = Callable[..., np.ndarray]
+"""``render(payload, seq, out=None) -> image`` of one stream."""
+_STREAM_TAGS = {"front_camera": 11, "wrist_camera": 12, "tactile_left": 21, "tactile_right": 22}
 
 
 class StationHardware:
@@ -54,6 +63,23 @@ class StationHardware:
         self._scenes: dict[tuple[str, str], SceneRenderer] = {}
         self.calibration: tuple[SensorCalibration, SensorCalibration] | None = None
         """(left, right) tactile calibration, set by the first episode that calibrates."""
+
+    def stream_renderer(self, stream: str, cup: CupModel) -> StreamRenderer:
+        """``render(payload, seq, out=None)`` of image stream ``stream`` (``STREAMS``) in scenes with
+        ``cup``: a pure function of the payload (world snapshot or contact state), the frame's
+        ``seq``, the station config and the cup, so any process that holds the same config renders
+        the same frame (``controller.sim.render_process``); ``out`` is a buffer to draw into."""
+        tag = _STREAM_TAGS[stream]
+        stream_seed = self.seed * 1000003 + tag
+        if stream in ("front_camera", "wrist_camera"):
+            mount = "front" if stream == "front_camera" else "wrist"
+            # The scene renderer is built on the first frame: a station whose images are drawn in a
+            # render process never builds its own (about half a second per camera).
+            return lambda snap, seq, out=None: self.scene(mount, cup).render(
+                snap, stream_seed + seq * 7919, out
+            )
+        gel = self.tactile_left if stream == "tactile_left" else self.tactile_right
+        return lambda state, seq, out=None: gel.render(state, stream_seed + seq * 7919, out)
 
     def scene(self, mount: str, cup: CupModel) -> SceneRenderer:
         """The RGB renderer of ``mount`` ("front" or "wrist") for scenes with ``cup``."""
@@ -104,34 +130,25 @@ class SimStation:
         self._snapshot_step = -1
         self._snapshot: WorldSnapshot | None = None
 
-        def camera(name: str, mount: str, cfg, seed_tag: int) -> FrameStream:
-            renderer = self.hardware.scene(mount, cup)
-            stream_seed = self.hardware_seed * 1000003 + seed_tag
-
-            def render(snap: WorldSnapshot, seq: int) -> object:
-                return renderer.render(snap, stream_seed + seq * 7919)
-
+        def camera(name: str, cfg) -> FrameStream:
+            render = self.hardware.stream_renderer(name, cup)
             return FrameStream(self, name, cfg.fps, cfg.latency_s, cfg.phase_s, render, self._shared_snapshot)
 
-        def tactile(name: str, left: bool, cfg, seed_tag: int) -> FrameStream:
-            renderer = self.hardware.tactile_left if left else self.hardware.tactile_right
-            stream_seed = self.hardware_seed * 1000003 + seed_tag
-
+        def tactile(name: str, left: bool, cfg) -> FrameStream:
             def capture() -> object:
                 contacts = self.world.contacts()
                 return contact_state(contacts[0] if left else contacts[1], pad, mirror=not left)
 
-            def render(state, seq: int) -> object:
-                return renderer.render(state, stream_seed + seq * 7919)
-
+            render = self.hardware.stream_renderer(name, cup)
             stream = FrameStream(self, name, cfg.fps, cfg.latency_s, cfg.phase_s, render, capture)
-            stream.gel = renderer  # type: ignore[attr-defined]  # exposed for cache statistics
+            # exposed for cache statistics
+            stream.gel = self.hardware.tactile_left if left else self.hardware.tactile_right  # type: ignore[attr-defined]
             return stream
 
-        self.front_camera = camera("front_camera", "front", sim.front_camera, 11)
-        self.wrist_camera = camera("wrist_camera", "wrist", sim.wrist_camera, 12)
-        self.tactile_left = tactile("tactile_left", True, sim.tactile_left, 21)
-        self.tactile_right = tactile("tactile_right", False, sim.tactile_right, 22)
+        self.front_camera = camera("front_camera", sim.front_camera)
+        self.wrist_camera = camera("wrist_camera", sim.wrist_camera)
+        self.tactile_left = tactile("tactile_left", True, sim.tactile_left)
+        self.tactile_right = tactile("tactile_right", False, sim.tactile_right)
         self.streams = (self.front_camera, self.wrist_camera, self.tactile_left, self.tactile_right)
         self._step_hooks: list[Callable[[], None]] = []
         for stream in self.streams:
@@ -152,6 +169,23 @@ class SimStation:
     def close_all(self) -> None:
         for device in (self.follower, self.leader, *self.streams):
             device.close()
+
+    def render_ahead(self, renderer: RenderProcess | None, streams: tuple[str, ...] = STREAMS) -> None:
+        """Render the exposures of ``streams`` in ``renderer`` (a process of this station config)
+        as they are taken — for headless runs that read every frame; None: render on first read."""
+        if renderer is not None and renderer.config != self.config:
+            raise ValueError("the render process was started for a different station config")
+        cup_name = self.scenario.cup.name
+        if renderer is not None:
+            streams = tuple(n for n in streams if n in renderer.streams)
+        for name in streams:
+            stream: FrameStream = getattr(self, name)
+            if renderer is None:
+                stream.render_ahead(None)
+            else:
+                stream.render_ahead(
+                    lambda payload, seq, name=name: renderer.submit(name, cup_name, payload, seq)
+                )
 
     def add_step_hook(self, hook: Callable[[], None]) -> None:
         """Run ``hook()`` after every physics step (under the lock); used by recorders of ground truth."""

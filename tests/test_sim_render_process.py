@@ -1,0 +1,138 @@
+"""Rendering the simulated image streams in a second process gives the very same frames, and fails
+loudly — never hangs — when that process fails."""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from controller.sim.episode import EpisodeConfig, EpisodeRunner, FrameRecord
+from controller.sim.render_process import (
+    ALL_STREAMS,
+    CAMERAS_ONLY,
+    RenderProcess,
+    RenderProcessError,
+)
+from controller.sim.station import STREAMS, SimStation, StationHardware
+from controller.station_config import StationConfig
+from controller.types import ControlMode
+
+
+@pytest.fixture(scope="module")
+def hardware() -> StationHardware:
+    return StationHardware()
+
+
+@pytest.fixture(scope="module")
+def all_streams() -> Iterator[RenderProcess]:
+    with RenderProcess(StationConfig(), ALL_STREAMS) as renderer:
+        renderer.prepare("plastic_cup")
+        yield renderer
+
+
+def _station_frames(hardware: StationHardware, renderer: RenderProcess | None) -> dict[str, list[np.ndarray]]:
+    """Every frame of the four streams over 1.5 s of a scripted closing gripper."""
+    station = SimStation(seed=4, hardware=hardware)
+    station.connect_all()
+    station.follower.enable()
+    if renderer is not None:
+        station.render_ahead(renderer)
+    frames: dict[str, list[np.ndarray]] = {name: [] for name in STREAMS}
+    last = dict.fromkeys(STREAMS, -1)
+    t = 0.0
+    while t < 1.5:
+        t += 0.01
+        if abs(t - 0.5) < 0.005:
+            station.follower.command_gripper(20.0, 1.0)
+        station.advance_to(t)
+        for name in STREAMS:
+            for frame in getattr(station, name).frames_after(last[name]):
+                frames[name].append(frame.image)
+                last[name] = frame.seq
+    return frames
+
+
+@pytest.mark.parametrize("groups", [ALL_STREAMS, CAMERAS_ONLY], ids=["all-streams", "cameras-only"])
+def test_a_render_process_draws_the_same_frames(hardware: StationHardware, all_streams: RenderProcess,
+                                                groups) -> None:
+    local = _station_frames(hardware, None)
+    if groups is ALL_STREAMS:
+        remote = _station_frames(hardware, all_streams)
+    else:
+        with RenderProcess(StationConfig(), groups) as renderer:
+            remote = _station_frames(hardware, renderer)
+    for name in STREAMS:
+        assert len(local[name]) == len(remote[name]) >= 40
+        for a, b in zip(local[name], remote[name], strict=True):
+            assert a.shape == b.shape and np.array_equal(a, b), name
+        assert not remote[name][-1].flags.writeable  # frames are read-only, like local ones
+
+
+class Digest:
+    """Episode sink hashing every image as it comes (an episode's frames are ~0.8 GB)."""
+
+    def __init__(self) -> None:
+        self.sha = hashlib.sha1()
+        self.frames = 0
+
+    def __call__(self, record: FrameRecord) -> None:
+        self.frames += 1
+        for key in sorted(record.images):
+            frame = record.images[key]
+            if frame is not None:
+                self.sha.update(key.encode())
+                self.sha.update(frame.image.tobytes())
+
+
+def test_an_episode_with_a_render_process_is_the_same_episode(hardware: StationHardware,
+                                                              all_streams: RenderProcess) -> None:
+    config = EpisodeConfig(mode=ControlMode.REFLEX, seed=2)
+    local_digest, remote_digest = Digest(), Digest()
+    local = EpisodeRunner(config, hardware=hardware).run(local_digest)
+    remote = EpisodeRunner(config, hardware=hardware, renderer=all_streams).run(remote_digest)
+    assert remote.outcome == local.outcome and remote.frames == local.frames == local_digest.frames > 100
+    assert remote_digest.sha.hexdigest() == local_digest.sha.hexdigest()
+
+
+def test_a_failed_render_raises_with_the_workers_traceback(all_streams: RenderProcess) -> None:
+    result = all_streams.submit("front_camera", "plastic_cup", "not a world snapshot", 7)
+    with pytest.raises(RenderProcessError, match="front_camera frame 7 failed") as info:
+        result()
+    assert "Traceback" in str(info.value)
+    # The worker keeps serving the next frames.
+    station = SimStation(seed=1)
+    ok = all_streams.submit("front_camera", "plastic_cup", station.world.snapshot(), 8)
+    assert ok().shape == (480, 640, 3)
+
+
+def test_a_dead_render_process_is_reported_not_waited_for() -> None:
+    renderer = RenderProcess(StationConfig(), CAMERAS_ONLY)
+    try:
+        renderer._workers[0].process.kill()  # the worker dies (OOM killer, a crash)
+        renderer._workers[0].process.join(10.0)
+        station = SimStation(seed=1)
+        t0 = time.monotonic()
+        with pytest.raises(RenderProcessError, match="not answering"):
+            renderer.submit("front_camera", "plastic_cup", station.world.snapshot(), 0)()
+        assert time.monotonic() - t0 < 20.0
+    finally:
+        renderer.close()
+    with pytest.raises(RenderProcessError, match="closed"):
+        renderer.submit("front_camera", "plastic_cup", None, 1)
+
+
+def test_render_process_arguments_are_checked(hardware: StationHardware, all_streams: RenderProcess) -> None:
+    with pytest.raises(ValueError, match="render groups"):
+        RenderProcess(StationConfig(), (("front_camera", "thermal_camera"),))
+    with pytest.raises(ValueError, match="two render groups"):
+        RenderProcess(StationConfig(), (("front_camera",), ("front_camera",)))
+    with pytest.raises(ValueError, match="unknown object"):
+        all_streams.prepare("mug")
+    other = StationConfig()
+    other = type(other)(sim=type(other.sim)(seed=99))
+    with pytest.raises(ValueError, match="different station config"):
+        SimStation(other).render_ahead(all_streams)
