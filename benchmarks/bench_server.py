@@ -10,6 +10,9 @@ Starts ``reflex-station serve`` (simulated station) as a subprocess on a free lo
 3. CPU: the server process's user+system CPU time over the streaming window (``/proc/<pid>/stat``),
    in % of one core.
 
+The telemetry figures include the age of the tactile metrics the reflex acted on and any fault
+events seen (a stale tactile frame would show as ``fault:stale_frame``).
+
 Run: ``python benchmarks/bench_server.py --seconds 10``. Client and server share the machine, so on a
 2-core host the numbers are upper bounds.
 """
@@ -56,6 +59,8 @@ def pct(values: list[float], q: float) -> float:
 def telemetry(base: str, seconds: float) -> dict:
     lat: list[float] = []
     steps: list[int] = []
+    ages: list[float] = []
+    faults: set[str] = set()
     with connect(f"ws://{base}/ws/telemetry") as ws:
         end = time.time() + seconds
         while time.time() < end:
@@ -63,6 +68,9 @@ def telemetry(base: str, seconds: float) -> dict:
             now = time.time()
             if msg.get("tick_wall_s"):
                 lat.append(1e3 * (now - msg["tick_wall_s"]))
+            if msg.get("tactile_age_ms") is not None and msg["state"] != "idle":
+                ages.append(msg["tactile_age_ms"])
+            faults.update(e for e in msg.get("events", []) if e.startswith("fault"))
             steps.append(msg["step"])
     rate = (len(steps) - 1) / seconds
     skipped = sum(b - a - 1 for a, b in itertools.pairwise(steps) if b > a)
@@ -73,6 +81,15 @@ def telemetry(base: str, seconds: float) -> dict:
         "p50_ms": round(pct(lat, 0.5), 2),
         "p95_ms": round(pct(lat, 0.95), 2),
         "max_ms": round(max(lat), 2),
+        # Age of the tactile metrics the reflex acted on (station clock), outside idle; the reflex
+        # faults beyond 80 ms (two periods).
+        "tactile_age_ms": {
+            "samples": len(ages),
+            "p50": round(pct(ages, 0.5), 1),
+            "p95": round(pct(ages, 0.95), 1),
+            "max": round(max(ages, default=float("nan")), 1),
+        },
+        "fault_events": sorted(faults),
     }
 
 
