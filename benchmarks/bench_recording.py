@@ -94,13 +94,23 @@ class LoopProbe:
         self.loop.close()
         shutil.rmtree(self._dir, ignore_errors=True)
 
-    def window(self, t0: float, t1: float) -> dict[str, float]:
+    def window(self, t0: float, t1: float, reference: np.ndarray | None = None) -> dict[str, float]:
+        """Tick statistics in [t0, t1); with the reference pacer's (deadline, lateness) rows also the
+        late ticks that no reference stall overlaps within one period (the loop's own lateness)."""
         ticks = [r for r in self.records if t0 <= r.tick_start_s < t1]
         periods = np.asarray([r.period_s for r in ticks], dtype=float)
         dev = np.abs(periods[np.isfinite(periods)] - LOOP_PERIOD_S) * 1e3
         late = np.asarray([r.tick_start_s - r.deadline_s for r in ticks]) * 1e3
         overruns = ticks[-1].overruns - ticks[0].overruns if ticks else 0
+        own = None
+        if reference is not None:
+            stalls = reference[reference[:, 1] > 0.002]
+            late_ticks = [r for r in ticks if r.tick_start_s - r.deadline_s > 0.002]
+            own = sum(1 for r in late_ticks
+                      if not np.any((stalls[:, 0] < r.tick_start_s + LOOP_PERIOD_S)
+                                    & (stalls[:, 0] + stalls[:, 1] > r.deadline_s - LOOP_PERIOD_S)))
         return {"ticks": len(ticks), "overruns": int(overruns), "late_over_2ms": int((late > 2.0).sum()),
+                "late_over_2ms_without_a_platform_stall": own,
                 "period_dev_p50_ms": float(np.percentile(dev, 50)),
                 "period_dev_p99_ms": float(np.percentile(dev, 99)),
                 "period_dev_max_ms": float(dev.max())}
@@ -196,7 +206,8 @@ def run_ours(seconds: float, root: Path) -> dict:
             "add_frame_ms_p50": float(np.percentile(add, 50)),
             "add_frame_ms_p99": float(np.percentile(add, 99)),
             "add_frame_ms_max": float(add.max()),
-            **{name: {"loop": probe.window(*span), "platform_reference": reference_window(lateness, *span)}
+            **{name: {"loop": probe.window(*span, lateness),
+                      "platform_reference": reference_window(lateness, *span)}
                for name, span in windows.items()},
             "video_mb": size / 1e6}
 
