@@ -11,10 +11,11 @@ Targets (25 Hz): period p99 |deviation| <= 2 ms and zero overruns.
 
 A reference process runs the same sleep+spin pacing with no work, in the same time window and half a
 period out of phase, so stalls imposed by the OS or hypervisor can be told apart from loop overhead.
-On the shared 2-vCPU Firecracker development VM the reference itself is late by > 2 ms on 2-4 % of
+On the shared 2-vCPU Firecracker development VM the reference itself is late by > 2 ms on 1-4 % of
 its deadlines (stalls of 10-80 ms, also with no load at all and even while busy-spinning), so the
-p99 target is not reachable there; the loop's late-tick count matches the reference's (about 20 of
-500 per 20 s each) and its median lateness is 2 µs with SCHED_FIFO and the 2 ms spin.
+p99 target is not reachable there. The loop matches the reference: 60 s on 2026-12-13, 38 of 1500
+loop ticks late by > 2 ms against 36 of 1500 reference deadlines (p99 lateness 10.9 vs 11.7 ms);
+its median lateness is 3 µs with SCHED_FIFO and the 2 ms spin.
 
     python benchmarks/bench_loop.py --seconds 60
     python benchmarks/bench_loop.py --seconds 20 --spin-ms 0 --no-realtime   # compare settings

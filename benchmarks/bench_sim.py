@@ -11,6 +11,10 @@ all four image streams at their default resolution: RGB 640x480 @ 30 fps, tactil
    station with the same seed, every stream read at its own frame rate (so every frame is rendered):
    the cost of the simulation and its sensors alone.
 
+Each is measured three ways in the same process: images drawn in this process, all four streams
+drawn in a render process (``controller.sim.render_process``, what ``collect`` uses), and only the two
+RGB cameras drawn there.
+
 Usage: python benchmarks/bench_sim.py [--mode reflex|manual] [--seed S] [--repeat N] [--cv-threads N]
 The best of ``--repeat`` runs is reported (the machine is shared; the minimum is the least disturbed).
 OpenCV runs single-threaded by default, as the station does (``--cv-threads 0`` keeps OpenCV's pool):
