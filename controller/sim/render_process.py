@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import threading
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -59,6 +60,21 @@ def stream_shapes(config: StationConfig) -> dict[str, tuple[int, int, int]]:
     }
 
 
+SPIN_S = 0.002
+"""Both sides poll the pipe this long before they block on it. A vCPU that idles between two frames
+is descheduled by the hypervisor: waking it costs more than the frame and its caches are cold
+(measured: a 0.22 ms frame took 0.6 ms in a worker that blocked between jobs)."""
+
+
+def _wait_hot(conn: Connection, spin_s: float, timeout_s: float | None) -> bool:
+    """True once ``conn`` has data: busy-polls for ``spin_s``, then blocks up to ``timeout_s``."""
+    deadline = time.perf_counter() + spin_s
+    while not conn.poll():
+        if time.perf_counter() >= deadline:
+            return conn.poll(timeout_s)
+    return True
+
+
 def _worker_main(config: StationConfig, rings: list[_Ring], conn: Connection) -> None:
     import cv2
 
@@ -74,6 +90,7 @@ def _worker_main(config: StationConfig, rings: list[_Ring], conn: Connection) ->
     renderers: dict[tuple[str, str], Callable[..., np.ndarray]] = {}
     try:
         while True:
+            _wait_hot(conn, SPIN_S, None)
             job = conn.recv()
             if job is None:
                 break
@@ -134,7 +151,7 @@ class _Worker:
     def wait(self, job_id: int) -> None:
         while self.done_upto < job_id:
             timeout = self.start_timeout_s if self.answered == 0 else 30.0
-            if not self.conn.poll(timeout):
+            if not _wait_hot(self.conn, SPIN_S, timeout):
                 raise self.gone(TimeoutError(f"no answer within {timeout:g} s"))
             try:
                 done, error = self.conn.recv()
