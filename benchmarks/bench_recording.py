@@ -11,6 +11,13 @@ Measures, for ``--seconds`` of recording (default 60):
   settings, in the Python 3.12 venv, as a subprocess) and the ratio of the stop-to-durable times.
 
 The 25 Hz loop is the real ``controller.loop.ControlLoop`` running the real reflex with its step log.
+
+Measured 2026-12-13 on the 2-core VM (60 s): 0 of 1800 frames refused, stop → durable 0.32 s,
+lerobot 81.8 s (255x). Loop late ticks (> 2 ms) alone / recording / alone: 9 of 749, 55 of 1497,
+16 of 746; the platform reference in the same windows: 23, 47, 40 deadlines late. Late loop ticks
+that no reference stall explains: 1-3 per 375 alone against 4-17 per 750 while recording (30 s
+windows, two runs) — the recorder's encoder threads share the loop's process, so "unchanged" is not
+met; the encoders would have to move to their own process.
 Usage: python benchmarks/bench_recording.py [--seconds 60] [--no-lerobot] [--json out.json]
 """
 
