@@ -35,6 +35,7 @@ from typing import Any, Protocol, TextIO
 
 COMMAND = "collect"
 EXIT_OK = 0
+EXIT_FAILED = 1
 EXIT_USAGE = 2
 
 MODES = ("reflex", "manual")
@@ -372,6 +373,33 @@ def run(args: argparse.Namespace, stream: TextIO | None = None, errors: TextIO |
         print(f"reflex-station {COMMAND}: error: {problem}", file=errors)
         return EXIT_USAGE
     started = time.perf_counter()
+    from controller.sim.episode import EpisodeError
+    from controller.sim.render_process import RenderProcessError
+
+    try:
+        results = _collect(options, stream, errors)
+    except (EpisodeError, RenderProcessError) as exc:
+        # Episodes already saved stay saved; the one that was running is discarded.
+        print(f"reflex-station {COMMAND}: error: {exc}", file=errors)
+        return EXIT_FAILED
+    if results is None:
+        return EXIT_USAGE
+    if options.out is not None:
+        try:
+            write_outputs(options.out, options, results)
+        except OSError as exc:
+            print(f"reflex-station {COMMAND}: error: cannot write {options.out}: {exc}", file=errors)
+            return EXIT_USAGE
+        print(
+            f"wrote {options.out / 'episodes.csv'} and {options.out / 'summary.json'} "
+            f"({time.perf_counter() - started:.1f} s)",
+            file=stream or sys.stdout,
+        )
+    return EXIT_OK
+
+
+def _collect(options: CollectOptions, stream: TextIO | None, errors: TextIO) -> list[Any] | None:
+    """The episodes' results; None (after printing why) when the dataset cannot be opened."""
     if options.out is None:
         results = collect_episodes(options, stream)
     else:
@@ -386,24 +414,13 @@ def run(args: argparse.Namespace, stream: TextIO | None = None, errors: TextIO |
             )
         except DatasetError as exc:
             print(f"reflex-station {COMMAND}: error: {root}: {exc}", file=errors)
-            return EXIT_USAGE
+            return None
         with recorder:
             results = collect_episodes(
                 options, stream, recorder=lambda i, runner: DatasetSink(recorder, runner, options)
             )
         print(f"recorded {len(results)} episode(s) into {root}", file=stream or sys.stdout)
-    if options.out is not None:
-        try:
-            write_outputs(options.out, options, results)
-        except OSError as exc:
-            print(f"reflex-station {COMMAND}: error: cannot write {options.out}: {exc}", file=errors)
-            return EXIT_USAGE
-        print(
-            f"wrote {options.out / 'episodes.csv'} and {options.out / 'summary.json'} "
-            f"({time.perf_counter() - started:.1f} s)",
-            file=stream or sys.stdout,
-        )
-    return EXIT_OK
+    return results
 
 
 def register(subparsers: Any) -> None:

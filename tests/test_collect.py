@@ -82,3 +82,20 @@ def test_recorder_receives_every_frame(tmp_path: Path):
     results = collect.collect_episodes(options, io.StringIO(), recorder=lambda _i, _runner: Sink())
     assert received == list(range(results[0].frames))
     assert closed == results
+
+
+def test_a_failing_render_process_exits_1_with_the_reason_and_saves_nothing(tmp_path, capsys, monkeypatch):
+    from controller.sim import render_process
+
+    def refuse(self, stream, cup_name, payload, seq):
+        raise render_process.RenderProcessError("the render process is not answering (test)")
+
+    monkeypatch.setattr(render_process.RenderProcess, "submit", refuse)
+    monkeypatch.setattr(collect.os, "cpu_count", lambda: 2)  # the render process is used on 2+ cores
+    out = tmp_path / "station"
+    assert cli.main(["collect", "--mode", "reflex", "--episodes", "1", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("reflex-station collect: error: the render process is not answering")
+    assert err.count("\n") == 1
+    assert not (out / "episodes.csv").exists()
+    assert not list((out / "datasets").rglob("*.parquet"))  # the running episode was discarded
