@@ -42,7 +42,7 @@ from controller.sim.episode import operator_view
 from controller.sim.operators import OperatorConfig, ScriptedOperator
 from controller.sim.outcome import judge_outcome
 from controller.sim.scenario import sample_scenario
-from controller.sim.station import RealtimeDriver, SimStation
+from controller.sim.station import RealtimeDriver, SimStation, StationHardware
 from controller.sim.world import CupMode
 from controller.station_config import StationConfig
 from controller.tactile import (
@@ -128,10 +128,13 @@ class _Rig:
         disturbance: bool,
         mode: ControlMode,
         on_tick: Callable[[], None],
+        hardware: StationHardware,
     ) -> None:
+        """``hardware``: the simulated sensors, shared by every scene of the session (building them
+        costs about a second; a scene reset should not)."""
         self.seed, self.object_name, self.disturbance = seed, object_name, disturbance
         self.scenario = sample_scenario(seed, object_name, disturbance)
-        self.station = SimStation(cfg.station, self.scenario, seed=seed)
+        self.station = SimStation(cfg.station, self.scenario, seed=seed, hardware=hardware)
         st = self.station
         for mount in ("front", "wrist"):  # now, not on the first video frame (maybe mid-grasp)
             st.hardware.scene(mount, self.scenario.cup)
@@ -277,6 +280,7 @@ class StationRuntime:
         self._stop = threading.Event()
         self._started = False
         self._diff_cache: tuple[int, Frame] | None = None
+        self._hardware: StationHardware | None = None
 
     # --- lifecycle ----------------------------------------------------------------------------------
 
@@ -378,7 +382,9 @@ class StationRuntime:
         self._generation += 1
         self._scene_used = False
         self._diff_cache = None
-        return _Rig(self.config, seed, object_name, disturbance, self._mode, self._note_tick)
+        if self._hardware is None:
+            self._hardware = StationHardware(self.config.station)
+        return _Rig(self.config, seed, object_name, disturbance, self._mode, self._note_tick, self._hardware)
 
     def _note_tick(self) -> None:
         # Called on the loop thread inside each tick: one deque append, no I/O.
