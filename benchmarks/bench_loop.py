@@ -143,6 +143,16 @@ def reference_pacer(seconds: float, period_s: float, spin_s: float, realtime: bo
     out.close()
 
 
+def late_ticks_explained(records, reference: np.ndarray, period_s: float) -> tuple[int, int]:
+    """(late ticks, of which overlap a stall of the reference pacer within one period): a late tick
+    that the bare pacer shared was the OS / hypervisor's doing. ``reference``: (deadline, lateness)."""
+    stalls = reference[reference[:, 1] > 0.002]
+    late = [r for r in records if r.tick_start_s - r.deadline_s > 0.002]
+    shared = sum(1 for r in late if np.any((stalls[:, 0] < r.tick_start_s + period_s)
+                                            & (stalls[:, 0] + stalls[:, 1] > r.deadline_s - period_s)))
+    return len(late), shared
+
+
 def describe_ms(name: str, values_ms: np.ndarray) -> str:
     return (f"{name}: p50 {percentile(values_ms, 50):.3f} ms, p90 {percentile(values_ms, 90):.3f} ms, "
             f"p99 {percentile(values_ms, 99):.3f} ms, max {values_ms.max():.3f} ms, "
@@ -249,14 +259,9 @@ def main(argv: list[str] | None = None) -> int:
     if baseline is not None:
         print(describe_ms("platform reference (bare sleep+spin pacer, own process, same window), "
                           "lateness", baseline[:, 1] * 1e3))
-        # Attribute each late loop tick: was the reference pacer also stalled around that time?
-        stalls = baseline[baseline[:, 1] > 0.002]
-        late = [r for r in records if r.tick_start_s - r.deadline_s > 0.002]
-        window = config.period_s
-        shared = sum(1 for r in late if np.any((stalls[:, 0] < r.tick_start_s + window)
-                                                & (stalls[:, 0] + stalls[:, 1] > r.deadline_s - window)))
+        late, shared = late_ticks_explained(records, baseline, config.period_s)
         print(f"late loop ticks (> 2 ms) overlapping a reference stall within one period: "
-              f"{shared} of {len(late)}")
+              f"{shared} of {late}")
     met = percentile(dev_ms, 99) <= 2.0 and stats.overruns == 0 and (replay is None or replay.ok)
     print(f"targets (period p99 deviation <= 2 ms, zero overruns, replay OK): {'MET' if met else 'NOT MET'}")
     tmp.cleanup()

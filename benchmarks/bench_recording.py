@@ -111,11 +111,10 @@ class LoopProbe:
         overruns = ticks[-1].overruns - ticks[0].overruns if ticks else 0
         own = None
         if reference is not None:
-            stalls = reference[reference[:, 1] > 0.002]
-            late_ticks = [r for r in ticks if r.tick_start_s - r.deadline_s > 0.002]
-            own = sum(1 for r in late_ticks
-                      if not np.any((stalls[:, 0] < r.tick_start_s + LOOP_PERIOD_S)
-                                    & (stalls[:, 0] + stalls[:, 1] > r.deadline_s - LOOP_PERIOD_S)))
+            from bench_loop import late_ticks_explained
+
+            n_late, shared = late_ticks_explained(ticks, reference, LOOP_PERIOD_S)
+            own = n_late - shared
         return {"ticks": len(ticks), "overruns": int(overruns), "late_over_2ms": int((late > 2.0).sum()),
                 "late_over_2ms_without_a_platform_stall": own,
                 "period_dev_p50_ms": float(np.percentile(dev, 50)),
