@@ -332,10 +332,10 @@ class Viewer3D:
             return True
 
     def _build_static_scene(self) -> None:
-        # No GUI controls here, so fold viser's panel away; look at the workspace from front-left.
-        self._server.gui.configure_theme(
-            control_layout="collapsible", show_logo=False, show_share_button=False
-        )
+        # No GUI controls here, so fold viser's panel away; dark like the console around it; look at
+        # the workspace from front-left.
+        self._server.gui.configure_theme(dark_mode=True, show_logo=False, show_share_button=False)
+        self._server.gui.main_panel.minimize()
         self._server.initial_camera.position = (0.95, -0.75, 0.6)
         self._server.initial_camera.look_at = (0.25, 0.0, 0.1)
         scene = self._server.scene
