@@ -239,10 +239,8 @@ class EpisodeRunner:
         st.follower.enable()
         st.follower.command_gripper(st.config.gripper_limits.opening_max_mm, cfg.reflex.effort_nm)
         left_proc, right_proc, thresholds = self._calibrate()
-        if self._renderer is None:
-            yield from self._calibrated_frames(left_proc, right_proc, thresholds, wall0)
-            return
-        # Every frame of these streams is read from here on: render each as it is exposed.
+        # Every frame of these streams is read from here on: with a render process, render each as
+        # it is exposed.
         streams = STREAMS if cfg.render_images else ("tactile_left", "tactile_right")
         st.render_ahead(self._renderer, streams)
         try:

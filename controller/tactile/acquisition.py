@@ -121,9 +121,7 @@ class SensorWorker:
         try:
             frame = self._source.latest_frame()
         except Exception as exc:  # reported as the worker would: the controller sees it and faults
-            self._publish(SideMetrics.failed(f"{self.name}: frame source failed: "
-                                             f"{type(exc).__name__}: {exc}"),
-                          processed=False, error=True)
+            self._source_failed(exc)
             return self.latest()
         if frame is None or frame.seq <= latest.seq:
             return latest
@@ -149,6 +147,10 @@ class SensorWorker:
             self._errors += int(error)
             self._caught_up += int(caught_up)
 
+    def _source_failed(self, exc: Exception) -> None:
+        self._publish(SideMetrics.failed(f"{self.name}: frame source failed: {type(exc).__name__}: {exc}"),
+                      processed=False, error=True)
+
     def _run(self) -> None:
         try:
             self._loop()
@@ -164,9 +166,7 @@ class SensorWorker:
             try:
                 frame = self._source.latest_frame()
             except Exception as exc:
-                self._publish(SideMetrics.failed(f"{self.name}: frame source failed: "
-                                                 f"{type(exc).__name__}: {exc}"),
-                              processed=False, error=True)
+                self._source_failed(exc)
                 self._stop.wait(self._poll_interval_s)
                 continue
             if frame is None or frame.seq == last_seq:
