@@ -1,0 +1,167 @@
+"""The experiment plan: typed, from TOML, the paper's protocol by default (issue "experiments").
+
+``reflex-station experiment PLAN.toml --out DIR`` runs the steps in order; each step is sized here.
+The default plan is the paper's single-seed protocol (Experiments 1a, 1c, 2 and 3); ``quick_plan()``
+is the same chain at toy sizes, for the test suite.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from enum import StrEnum
+from pathlib import Path
+
+from controller.config_loader import ConfigError, from_mapping, load_toml, require
+
+PAPER_SEEDS = (42, 3407, 2025, 7, 123)
+"""Training seeds of the paper's additional-seed robustness tables."""
+
+
+class Variant(StrEnum):
+    """A training-data / objective variant (the rows of the paper's tables)."""
+
+    REFLEX = "reflex"  # reflex-regulated demonstrations
+    VISUAL_MANUAL = "visual_manual"  # visually screened manual demonstrations (30 of 100)
+    CONTACT_MANUAL = "contact_manual"  # contact-screened manual (top 30 of 100 by CQ-near occupancy)
+    REFLEX_DYN = "reflex_dyn"  # reflex demonstrations + the gripper dynamics loss
+
+
+class Condition(StrEnum):
+    ID = "id"  # the training cup, randomized placement
+    OOD = "ood"  # the unseen paper cup
+    DISTURBANCE = "disturbance"  # the randomized stick-push disturbance
+
+
+class Labeling(StrEnum):
+    SIMULATED = "simulated"  # the stated-error-model panel (experiment.simulated_panel)
+    HUMAN = "human"  # wait for five annotators through the labeling pages
+
+
+@dataclass(frozen=True)
+class CollectStep:
+    reflex_episodes: int = 30
+    manual_episodes: int = 100
+    seed: int = 0  # scene seeds are seed .. seed + n - 1 for each mode (paired across modes)
+    object: str = "plastic_cup"
+
+    def validate(self) -> None:
+        require(self.reflex_episodes >= 2, "reflex_episodes", "must be >= 2 (train + validation)")
+        require(self.manual_episodes >= 2, "manual_episodes", "must be >= 2")
+        require(self.seed >= 0, "seed", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class LabelStep:
+    panel: Labeling = Labeling.SIMULATED
+    panel_seed: int = 0
+    p_confuse: float = 0.1
+    p_deformation_flip: float = 0.1
+
+    def validate(self) -> None:
+        require(0.0 <= self.p_confuse <= 1.0, "p_confuse", "must be in [0, 1]")
+        require(0.0 <= self.p_deformation_flip <= 1.0, "p_deformation_flip", "must be in [0, 1]")
+
+
+@dataclass(frozen=True)
+class PoolStep:
+    visual_n: int = 30  # the paper: 30 of 100 visually screened
+    contact_n: int = 30  # the paper: top 30 of 100 by CQ-near occupancy
+    selection_seed: int = 0
+
+    def validate(self) -> None:
+        require(self.visual_n >= 2, "visual_n", "must be >= 2")
+        require(self.contact_n >= 2, "contact_n", "must be >= 2")
+
+
+@dataclass(frozen=True)
+class TrainStep:
+    variants: tuple[Variant, ...] = tuple(Variant)
+    seeds: tuple[int, ...] = (42,)
+    preset: str = "cpu"
+    steps: int = 2000
+    batch: int = 8
+    dyn_loss: float = 0.1  # λ_dyn of the reflex_dyn variant (the paper's 0.1)
+
+    def validate(self) -> None:
+        require(len(self.variants) > 0, "variants", "name at least one variant")
+        require(len(set(self.variants)) == len(self.variants), "variants", "must not repeat")
+        require(len(self.seeds) > 0, "seeds", "name at least one seed")
+        require(len(set(self.seeds)) == len(self.seeds), "seeds", "must not repeat")
+        require(self.preset in ("cpu", "paper"), "preset", "must be 'cpu' or 'paper'")
+        require(self.steps >= 1, "steps", "must be >= 1")
+        require(self.batch >= 1, "batch", "must be >= 1")
+        require(self.dyn_loss > 0, "dyn_loss", "must be > 0")
+
+
+@dataclass(frozen=True)
+class EvaluateStep:
+    trials: int = 20
+    conditions: tuple[Condition, ...] = (Condition.ID, Condition.OOD, Condition.DISTURBANCE)
+    arbiter: tuple[bool, ...] = (False, True)  # policy-only and policy + arbiter
+    seed: int = 1000  # trial i uses scene seed seed + i for every policy and gripper mode
+
+    def validate(self) -> None:
+        require(self.trials >= 1, "trials", "must be >= 1")
+        require(len(self.conditions) > 0, "conditions", "name at least one condition")
+        require(len(self.arbiter) > 0, "arbiter", "name at least one gripper mode")
+        require(self.seed >= 0, "seed", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class ExperimentPlan:
+    name: str = "paper"
+    collect: CollectStep = field(default_factory=CollectStep)
+    label: LabelStep = field(default_factory=LabelStep)
+    pools: PoolStep = field(default_factory=PoolStep)
+    train: TrainStep = field(default_factory=TrainStep)
+    evaluate: EvaluateStep = field(default_factory=EvaluateStep)
+
+    def validate(self) -> None:
+        require(bool(self.name.strip()), "name", "must not be empty")
+        require(self.pools.visual_n <= self.collect.manual_episodes, "pools.visual_n",
+                f"cannot select {self.pools.visual_n} of {self.collect.manual_episodes} manual episodes")
+        require(self.pools.contact_n <= self.collect.manual_episodes, "pools.contact_n",
+                f"cannot select {self.pools.contact_n} of {self.collect.manual_episodes} manual episodes")
+
+
+def default_plan() -> ExperimentPlan:
+    return ExperimentPlan()
+
+
+def quick_plan() -> ExperimentPlan:
+    """The whole chain at toy sizes (minutes on two cores): for tests, not for conclusions."""
+    return ExperimentPlan(
+        name="quick",
+        collect=CollectStep(reflex_episodes=3, manual_episodes=4),
+        pools=PoolStep(visual_n=2, contact_n=2),
+        train=TrainStep(steps=10, batch=2),
+        evaluate=EvaluateStep(trials=2, conditions=(Condition.ID,)),
+    )
+
+
+def multiseed_plan() -> ExperimentPlan:
+    """The paper's additional-seed robustness tables: every variant over the five seeds."""
+    return replace(default_plan(), name="multiseed", train=TrainStep(seeds=PAPER_SEEDS))
+
+
+def load_plan(path: str | Path) -> ExperimentPlan:
+    """A plan from TOML (top-level keys are the dataclass fields); unknown keys name themselves."""
+    return load_toml(ExperimentPlan, path)
+
+
+def plan_from_mapping(data: dict) -> ExperimentPlan:
+    return from_mapping(ExperimentPlan, data)
+
+
+__all__ = [
+    "Condition",
+    "ConfigError",
+    "ExperimentPlan",
+    "Labeling",
+    "Variant",
+    "default_plan",
+    "load_plan",
+    "multiseed_plan",
+    "plan_from_mapping",
+    "quick_plan",
+]
