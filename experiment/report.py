@@ -15,6 +15,7 @@ from __future__ import annotations
 import html
 import json
 import math
+import re
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -292,14 +293,19 @@ class ReportBuilder:
 # ------------------------------------------------------------------------------------------- html
 
 
+def _cell(text: str) -> str:
+    """Escaped cell text; ``10^-7`` becomes a superscript."""
+    return re.sub(r"10\^(-?\d+)", r"10<sup>\1</sup>", html.escape(text))
+
+
 def _table_html(t: Table) -> str:
     has_paper = any(r.paper for r in t.rows)
     head = "".join(f"<th>{html.escape(c)}</th>" for c in t.columns)
     paper_head = '<th class="paper">Paper</th>' if has_paper else ""
     body = []
     for r in t.rows:
-        cells = "".join(f"<td>{html.escape(c)}</td>" for c in r.cells)
-        paper_cell = (f'<td class="paper">{html.escape(" · ".join(r.paper))}</td>' if has_paper else "")
+        cells = "".join(f"<td>{_cell(c)}</td>" for c in r.cells)
+        paper_cell = f'<td class="paper">{_cell(" · ".join(r.paper))}</td>' if has_paper else ""
         body.append(f"<tr><th scope=row>{html.escape(r.title)}</th>{cells}{paper_cell}</tr>")
     note = f"<p class=note>{html.escape(t.note)}</p>" if t.note else ""
     return (f'<section id="{t.key}"><h2>{html.escape(t.title)}</h2><table><thead><tr><th></th>{head}'
@@ -328,7 +334,8 @@ def killer_plot_svg(trials: Sequence[TrialRecord], band: TeacherBand, cq_thresho
         return height - pad - (height - 2 * pad) * v / f_max
 
     colours = ["#2b8cbe", "#e34a33", "#31a354", "#756bb1"]
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+    legend_h = 16 * len(picks)
+    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height + legend_h}" '
              f'role="img" aria-label="F_n,min over time">',
              f'<rect x="{pad}" y="{y(band.high):.1f}" width="{width - 2 * pad}" '
              f'height="{y(band.low) - y(band.high):.1f}" fill="#999" opacity="0.2"/>',
@@ -336,8 +343,13 @@ def killer_plot_svg(trials: Sequence[TrialRecord], band: TeacherBand, cq_thresho
              f'stroke="#555" stroke-dasharray="4 3"/>',
              f'<text x="{width - pad}" y="{y(cq_threshold) - 4:.1f}" text-anchor="end" font-size="11">'
              f"CQ onset {cq_threshold}</text>",
-             f'<text x="{pad + 4}" y="{y(band.high) + 12:.1f}" font-size="11">teacher band '
-             f"{html.escape(band.text())}</text>",
+             f'<text x="{width - pad - 4}" y="{y(band.low) - 4:.1f}" text-anchor="end" font-size="11">'
+             f"teacher band {html.escape(band.text())}</text>",
+             f'<text x="{pad - 4}" y="{y(0) + 4:.1f}" text-anchor="end" font-size="10">0</text>',
+             f'<text x="{pad - 4}" y="{y(band.center) + 4:.1f}" text-anchor="end" font-size="10">'
+             f"{band.center:.2f}</text>",
+             f'<text x="{x(t_max):.1f}" y="{height - pad + 14}" text-anchor="end" font-size="10">'
+             f"{t_max:.1f}</text>",
              f'<line x1="{pad}" x2="{pad}" y1="{pad}" y2="{height - pad}" stroke="#333"/>',
              f'<line x1="{pad}" x2="{width - pad}" y1="{height - pad}" y2="{height - pad}" stroke="#333"/>',
              f'<text x="{width / 2}" y="{height - 8}" text-anchor="middle" font-size="12">time (s)</text>',
@@ -348,7 +360,7 @@ def killer_plot_svg(trials: Sequence[TrialRecord], band: TeacherBand, cq_thresho
                        if math.isfinite(b))
         colour = colours[i % len(colours)]
         parts.append(f'<polyline fill="none" stroke="{colour}" stroke-width="1.5" points="{pts}"/>')
-        parts.append(f'<text x="{pad + 8}" y="{pad + 14 * (i + 1)}" fill="{colour}" font-size="12">'
+        parts.append(f'<text x="{pad}" y="{height + 16 * i + 4}" fill="{colour}" font-size="12">'
                      f"{html.escape(VARIANT_TITLES.get(variant, variant))}, trial {t.trial}</text>")
     parts.append("</svg>")
     return "".join(parts)
@@ -370,7 +382,7 @@ def _trials_html(trials: Sequence[TrialRecord]) -> str:
             f"<tbody>{''.join(rows)}</tbody></table></section>")
 
 
-_STYLE = """body{font:14px system-ui,sans-serif;margin:2em auto;max-width:1100px;color:#222}
+_STYLE = """body{font:14px system-ui,sans-serif;margin:2em auto;padding:0 1.5em;max-width:1100px;color:#222}
 table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:left}
 th.paper,td.paper{background:#f4f4f4;color:#555}.note{color:#555;font-size:12px}
 .warn{background:#fff3cd;border:1px solid #e0c36a;padding:.5em 1em}"""
