@@ -133,7 +133,7 @@ def quick_plan() -> ExperimentPlan:
     return ExperimentPlan(
         name="quick",
         collect=CollectStep(reflex_episodes=3, manual_episodes=4),
-        pools=PoolStep(visual_n=2, contact_n=2),
+        pools=PoolStep(visual_n=1, contact_n=2),
         train=TrainStep(steps=10, batch=2),
         evaluate=EvaluateStep(trials=2, conditions=(Condition.ID,)),
     )
