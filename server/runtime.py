@@ -281,6 +281,10 @@ class StationRuntime:
         self._started = False
         self._diff_cache: tuple[int, Frame] | None = None
         self._hardware: StationHardware | None = None
+        self._clock_samples: deque[tuple[float, float]] = deque(maxlen=240)
+        """(wall monotonic s, simulated s) per teleop tick, for the simulator's real-time factor."""
+        self._saving: dict[str, Any] | None = None
+        self._last_session: dict[str, Any] | None = None
 
     # --- lifecycle ----------------------------------------------------------------------------------
 
@@ -382,6 +386,7 @@ class StationRuntime:
         self._generation += 1
         self._scene_used = False
         self._diff_cache = None
+        self._clock_samples.clear()
         if self._hardware is None:
             self._hardware = StationHardware(self.config.station)
         return _Rig(self.config, seed, object_name, disturbance, self._mode, self._note_tick, self._hardware)
@@ -436,58 +441,123 @@ class StationRuntime:
         }
 
     def session_state(self) -> dict[str, Any]:
-        """Small, cheap snapshot for every telemetry sample and ``/api/status``."""
-        with self._lock:
-            rig = self._rig
-            rec = self._recording
-            writer_status = None
-            if rec is not None and self._writer is not None:
-                writer_status = self._writer.recording_status()
-            scripted = self._scripted
-            out: dict[str, Any] = {
-                "running": rig is not None and self._started,
-                "mode": self._mode.value,
-                "armed": self._armed,
-                "estopped": self._estopped,
-                "scripted": None
-                if scripted is None
-                else {"phase": scripted.phase.value, "record": self._scripted_record},
-                "last_scripted": self._last_scripted,
-                "scene": None
-                if rig is None
-                else {
-                    "seed": rig.seed,
-                    "object": rig.object_name,
-                    "disturbance": rig.disturbance,
-                    "used": self._scene_used,
-                    "cup_mode": rig.station.world.mode.value,
-                },
-                "episodes_saved": self._episodes_saved,
-                "last_episode": self._last_episode,
-                "recording": None,
-                "errors": list(self._errors),
-            }
-            if rec is not None:
-                out["recording"] = {
-                    "episode_index": rec["episode_index"],
-                    "task": rec["task"],
-                    "mode": rec["mode"],
-                    "elapsed_s": self._wall() - rec["started_wall_s"],
-                    "frames": rec["frames"],
-                    "refused": writer_status.refused_frames if writer_status is not None else 0,
-                    "skipped": rec["skipped"],
-                }
-            if rig is not None:
-                stats = rig.loop.stats
-                out["loop"] = {
-                    "running": rig.loop.running,
-                    "overruns": stats.overruns,
-                    "ticks": stats.ticks,
-                    "error": None if rig.loop.error is None else repr(rig.loop.error),
-                    "actuation_refused": rig.actuation_refused,
-                }
-                out["devices"] = self._devices(rig)
+        """Small, cheap snapshot for every telemetry sample and ``/api/status``.
+
+        While a long state change holds the lock (saving an episode takes seconds), the last snapshot
+        is returned with the ``saving`` note, so telemetry keeps flowing and the console shows it.
+        """
+        if not self._lock.acquire(timeout=0.05):
+            cached, saving = self._last_session, self._saving
+            if cached is not None:
+                out = dict(cached, saving=saving, busy=True)
+                if saving is not None:
+                    out["recording"] = None
+                return out
+            self._lock.acquire()
+        try:
+            out = self._session_state_locked()
+            self._last_session = out
             return out
+        finally:
+            self._lock.release()
+
+    def real_time_factor(self, window_s: float = 5.0) -> float | None:
+        """Simulated seconds per wall second over the last ``window_s`` (None: not enough samples)."""
+        samples = list(self._clock_samples)
+        if len(samples) < 2:
+            return None
+        wall1, sim1 = samples[-1]
+        first = next(((w, t) for w, t in samples if wall1 - w <= window_s), samples[0])
+        if wall1 - first[0] < 0.5:
+            return None
+        return (sim1 - first[1]) / (wall1 - first[0])
+
+    def _safety(self, rig: _Rig | None) -> dict[str, Any]:
+        """ARMED / DISARMED / E-STOP / FAULT for the console's header, with the reason for a fault."""
+        if self._estopped:
+            return {"state": "estop", "reason": "emergency stop latched: Arm (re-arm) clears it"}
+        reason = None
+        if rig is None:
+            reason = "the station is not running"
+        elif rig.loop.error is not None:
+            reason = f"control loop stopped: {rig.loop.error!r}"
+        elif not rig.loop.running:
+            reason = "control loop not running"
+        elif rig.driver.error is not None:
+            reason = f"simulator stopped: {rig.driver.error!r}"
+        elif not rig.station.follower.connected:
+            reason = "follower disconnected"
+        else:
+            latest = rig.loop.latest()
+            if latest is not None and latest.state == "fault":
+                faults = [e for e in latest.events if e.startswith("fault")]
+                reason = "reflex fault (" + (", ".join(faults) or "latched") + "): Arm (re-arm) clears it"
+        if reason is not None:
+            return {"state": "fault", "reason": reason}
+        return {"state": "armed" if self._armed else "disarmed", "reason": None}
+
+    def _session_state_locked(self) -> dict[str, Any]:
+        rig = self._rig
+        rec = self._recording
+        writer_status = None
+        if rec is not None and self._writer is not None:
+            writer_status = self._writer.recording_status()
+        scripted = self._scripted
+        out: dict[str, Any] = {
+            "running": rig is not None and self._started,
+            "mode": self._mode.value,
+            "armed": self._armed,
+            "estopped": self._estopped,
+            "scripted": None
+            if scripted is None
+            else {"phase": scripted.phase.value, "record": self._scripted_record},
+            "last_scripted": self._last_scripted,
+            "scene": None
+            if rig is None
+            else {
+                "seed": rig.seed,
+                "object": rig.object_name,
+                "disturbance": rig.disturbance,
+                "used": self._scene_used,
+                "cup_mode": rig.station.world.mode.value,
+            },
+            "episodes_saved": self._episodes_saved,
+            "last_episode": self._last_episode,
+            "recording": None,
+            "errors": list(self._errors),
+            "safety": self._safety(rig),
+            "saving": self._saving,
+            "busy": False,
+            "sim": {
+                "real_time_factor": self.real_time_factor(),
+                "window_s": 5.0,
+                "t_s": None if rig is None else rig.station.now_s,
+            },
+        }
+        if rec is not None:
+            out["recording"] = {
+                "episode_index": rec["episode_index"],
+                "task": rec["task"],
+                "mode": rec["mode"],
+                "elapsed_s": self._wall() - rec["started_wall_s"],
+                "wall_elapsed_s": self._wall() - rec["started_wall_s"],
+                "sim_elapsed_s": None if rig is None else rig.station.now_s - rec["started_sim_s"],
+                "recorded_s": rec["frames"] / self.config.teleop_hz,
+                "frames": rec["frames"],
+                "refused": writer_status.refused_frames if writer_status is not None else 0,
+                "skipped": rec["skipped"],
+            }
+        if rig is not None:
+            stats = rig.loop.stats
+            out["loop"] = {
+                "running": rig.loop.running,
+                "overruns": stats.overruns,
+                "ticks": stats.ticks,
+                "error": None if rig.loop.error is None else repr(rig.loop.error),
+                "actuation_refused": rig.actuation_refused,
+            }
+            out["devices"] = self._devices(rig)
+        return out
 
     def _devices(self, rig: _Rig) -> dict[str, Any]:
         st = rig.station
@@ -611,6 +681,12 @@ class StationRuntime:
                 self._stop_scripted("disarmed")
             self._armed = False
 
+    def _refuse_if_estopped(self, action: str) -> None:
+        if self._estopped:
+            raise RuntimeConflict(
+                f"cannot {action}: the emergency stop is latched; press Arm (re-arm) to clear it first"
+            )
+
     def emergency_stop(self) -> None:
         """Latched stop of all motion; always accepted. ``arm()`` resumes."""
         with self._lock:
@@ -628,6 +704,7 @@ class StationRuntime:
                 raise RuntimeConflict(
                     "gripper buttons work in manual mode only (the reflex owns the gripper)"
                 )
+            self._refuse_if_estopped("use the gripper buttons")
             if not self._armed:
                 raise RuntimeConflict("the robot is not armed")
             if self._scripted is not None:
@@ -640,6 +717,7 @@ class StationRuntime:
     def set_leader(self, joints_rad: list[float], gripper_pct: float) -> None:
         with self._lock:
             rig = self._rig_or_conflict()
+            self._refuse_if_estopped("move the leader")
             if self._scripted is not None:
                 raise RuntimeConflict("the scripted operator is driving the leader")
             if len(joints_rad) != 5:
@@ -653,6 +731,7 @@ class StationRuntime:
     ) -> None:
         with self._lock:
             rig = self._rig_or_conflict()
+            self._refuse_if_estopped("reset the scene")
             if self._recording is not None:
                 raise RuntimeConflict("stop or discard the recording before resetting the scene")
             if self._scripted is not None:
@@ -672,15 +751,17 @@ class StationRuntime:
             old.stop()
             old.station.close_all()
         rig = self._build_rig(seed, object_name, disturbance)
+        if self._estopped:  # a new scene never clears a latched stop; only arm() does
+            rig.station.follower.emergency_stop()
         rig.start()
         self._rig = rig
         self._armed = False
-        self._estopped = False
 
     def run_scripted(self, record: bool, task: str, operator: str = "scripted") -> None:
         """Run the scripted operator for one episode in the current mode (fresh scene if used)."""
         with self._lock:
             rig = self._rig_or_conflict()
+            self._refuse_if_estopped("run the scripted operator")
             if self._scripted is not None:
                 raise RuntimeConflict("the scripted operator is already running")
             if record and self._recording is not None:
@@ -691,7 +772,8 @@ class StationRuntime:
                 self._reset_locked(rig.seed + 1, rig.object_name, rig.disturbance)
                 rig = self._rig
                 assert rig is not None
-            self.arm()
+            if not self._armed:
+                self.arm()  # never after an e-stop: refused above, only an explicit arm() clears it
             state = rig.station.follower.read_state()
             rng = np.random.default_rng(
                 [rig.seed, 0x0FE7, 1 if self._mode is ControlMode.MANUAL else 0, self._scripted_runs]
@@ -726,6 +808,7 @@ class StationRuntime:
     def start_recording(self, task: str, operator: str = "", extra: dict[str, Any] | None = None) -> int:
         with self._lock:
             self._rig_or_conflict()
+            self._refuse_if_estopped("start recording")
             if self._recording is not None:
                 raise RuntimeConflict(f"episode {self._recording['episode_index']} is already recording")
             return self._start_recording_locked(task, operator, extra or {})
@@ -753,6 +836,7 @@ class StationRuntime:
             "task": task,
             "mode": self._mode.value,
             "started_wall_s": self._wall(),
+            "started_sim_s": rig.station.now_s,
             "frames": 0,
             "skipped": 0,
             "fn_min": [],
@@ -808,13 +892,19 @@ class StationRuntime:
                 "suggested_deformation": outcome.deformed,
                 "outcome_reasons": list(outcome.reasons),
             }
-        report = self._writer.save_episode()
+        self._saving = {"episode_index": rec["episode_index"], "since_wall_s": self._wall()}
+        try:
+            report = self._writer.save_episode()
+        finally:
+            self._saving = None
         summary = {
             "episode_index": rec["episode_index"],
             "task": rec["task"],
             "mode": rec["mode"],
             "frames": report.length,
             "duration_s": report.duration_s,
+            "duration_clock": f"dataset time: frames / {self.config.teleop_hz} fps (simulated clock)",
+            "wall_duration_s": self._wall() - rec["started_wall_s"],
             "dropped_frames": report.refused_frames,
             "camera_frames_skipped": report.dropped_camera_frames,
             "skipped_frames": rec["skipped"],
@@ -896,6 +986,7 @@ class StationRuntime:
             if rig is None:
                 return
             st = rig.station
+            self._clock_samples.append((time.monotonic(), st.now_s))
             follower = st.follower
             state = follower.read_state()
             record = rig.loop.latest()

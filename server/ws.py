@@ -106,6 +106,10 @@ def telemetry_sample(
                     "episodes_saved",
                     "last_episode",
                     "errors",
+                    "safety",
+                    "saving",
+                    "busy",
+                    "sim",
                 )
             },
             "loop_status": session.get("loop"),
