@@ -119,6 +119,10 @@ def create_app(
     def root() -> RedirectResponse:
         return RedirectResponse("/console")
 
+    @app.get("/favicon.ico", include_in_schema=False)
+    def favicon() -> FileResponse:
+        return FileResponse(WEB_DIR / "static" / "favicon.ico", media_type="image/x-icon")
+
     @app.get("/console", include_in_schema=False)
     def console() -> FileResponse:
         return FileResponse(WEB_DIR / "console.html", headers={"Cache-Control": "no-cache"})

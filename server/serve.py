@@ -16,7 +16,7 @@ def _serve(args: argparse.Namespace) -> int:
     from controller.config_loader import ConfigError
     from server.auth import USERS_FILE, UserStore, check_bind
 
-    problem = check_bind(args.host, args.auth)
+    problem = check_bind(args.host, args.auth) or _port_problem(args)
     if problem:
         return fail("serve", problem)
     data_dir = Path(args.data_dir)
@@ -36,6 +36,11 @@ def _serve(args: argparse.Namespace) -> int:
     except (ConfigError, OSError, ValueError) as exc:
         return fail("serve", str(exc))
 
+    try:
+        sock = _listen_socket(args.host, args.port)
+    except OSError as exc:
+        return fail("serve", f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}")
+
     import uvicorn
 
     from server.app import create_app
@@ -47,13 +52,57 @@ def _serve(args: argparse.Namespace) -> int:
     # the tactile metrics past the reflex's staleness horizon.
     gc.collect()
     gc.freeze()
-    print(
+    banner = (
         f"Reflex Station console: http://{args.host}:{args.port}/console  (data: {data_dir.resolve()}, "
-        f"auth {'on' if args.auth else 'off: loopback local operator'})",
-        flush=True,
+        f"auth {'on' if args.auth else 'off: loopback local operator'})"
     )
-    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, ws="websockets-sansio")
+
+    class _Server(uvicorn.Server):
+        async def startup(self, sockets: Any = None) -> None:
+            await super().startup(sockets)
+            if self.started:  # the station runs and the socket accepts: only now is the URL true
+                print(banner, flush=True)
+
+    config = uvicorn.Config(app, log_level=args.log_level, ws="websockets-sansio")
+    server = _Server(config)
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+    if not server.started:
+        return fail("serve", "the station did not start (see the log above)")
     return EXIT_OK
+
+
+def _port_problem(args: argparse.Namespace) -> str | None:
+    """Why ``--port`` / ``--viewer-port`` cannot be used (before anything starts), or None."""
+    if not 1 <= args.port <= 65535:
+        return f"--port {args.port}: must be 1..65535"
+    viewer = getattr(args, "viewer_port", None)
+    if viewer is None and args.port == 65535:
+        return ("--port 65535 leaves no default --viewer-port (--port + 1); "
+                "give --viewer-port N, or 0 to disable the 3D view")
+    if viewer is not None and not 0 <= viewer <= 65535:
+        return f"--viewer-port {viewer}: must be 0 (disabled) or 1..65535"
+    if viewer is not None and viewer == args.port:
+        return f"--viewer-port {viewer} is the HTTP --port; choose another (or 0 to disable the 3D view)"
+    return None
+
+
+def _listen_socket(host: str, port: int) -> Any:
+    """Bind before the station starts, so a taken port is a one-line error, not a traceback."""
+    import socket
+
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError:
+        sock.close()
+        raise
+    sock.set_inheritable(True)
+    return sock
 
 
 def _settings(args: argparse.Namespace) -> Any:
