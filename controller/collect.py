@@ -7,8 +7,10 @@ Episode i runs with seed ``S + i`` (so any single episode can be re-run alone). 
 line of the outcome table is printed as soon as it finishes; a summary follows. With ``--out DIR`` (a
 station data directory, the same layout ``reflex-station serve --data-dir`` uses) every episode is
 recorded into the LeRobot v3.0 dataset ``DIR/datasets/NAME`` (``--dataset``, appended across runs)
-and indexed in ``DIR/index.sqlite`` (``--db``), and the per-episode results are written to
-``DIR/episodes.csv`` and ``DIR/summary.json``. The outcome is the simulator's suggested label
+and indexed in ``DIR/index.sqlite`` (``--db``), and the per-episode results are appended to
+``DIR/episodes.csv`` (one row per episode, tagged with the run's id) and ``DIR/summary.json`` (one
+entry per run plus the totals over every run in the folder): like the dataset, an earlier run's
+results are never overwritten. The outcome is the simulator's suggested label
 (``controller.sim.outcome``); it is stored as a suggestion, humans still label.
 
 Recording: ``collect_episodes(..., recorder=...)`` hands every episode's ``FrameRecord`` stream (30 Hz:
@@ -30,6 +32,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
@@ -173,6 +176,9 @@ def _check_out(out: Path | None) -> str | None:
     return None
 
 
+_RUN_COLUMNS = ("run_id", "mode", "object", "disturbance", "dataset", "episode_index")
+"""Which run and dataset episode a row belongs to (rows of several runs share one file)."""
+
 _COLUMNS = (
     "seed",
     "label",
@@ -289,21 +295,54 @@ def collect_episodes(
     counts = summary["counts"]
     print(
         f"summary: stable {counts['stable']}/{len(results)}, loose {counts['loose']}, drop {counts['drop']}, "
-        f"irreversible deformation {summary['irreversible_deformation']}, "
+        f"deformation: visible dent {summary['visible_deformation']}, "
+        f"irreversible {summary['irreversible_deformation']}, "
         f"speed {summary['speed_factor']}x real time",
         file=stream,
     )
     return results
 
 
-def write_outputs(out: Path, options: CollectOptions, results: Sequence[Any]) -> None:
+def new_run_id() -> str:
+    """UTC time to the microsecond: sorts like the runs and never repeats within one folder."""
+    return datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")
+
+
+def write_outputs(
+    out: Path,
+    options: CollectOptions,
+    results: Sequence[Any],
+    run_id: str | None = None,
+    episode_indices: Sequence[int] | None = None,
+) -> None:
+    """Append this run's rows to ``episodes.csv`` and its entry to ``summary.json`` (atomically)."""
     out.mkdir(parents=True, exist_ok=True)
-    with (out / "episodes.csv").open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=_COLUMNS)
-        writer.writeheader()
-        for result in results:
-            writer.writerow(_row(result))
-    payload = {
+    run_id = run_id or new_run_id()
+    indices = list(episode_indices) if episode_indices is not None else [None] * len(results)
+    csv_path = out / "episodes.csv"
+    fields = [*_RUN_COLUMNS, *_COLUMNS]
+    if csv_path.exists() and csv_path.stat().st_size > 0:
+        with csv_path.open(newline="") as fh:
+            header = next(csv.reader(fh), [])
+        if header != fields:  # an older layout: keep it as it is, start the current one beside it
+            csv_path.rename(out / f"episodes.before-{run_id}.csv")
+    new_file = not csv_path.exists()
+    with csv_path.open("a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=fields)
+        if new_file:
+            writer.writeheader()
+        for result, index in zip(results, indices, strict=True):
+            writer.writerow({
+                "run_id": run_id, "mode": options.mode, "object": options.object_name,
+                "disturbance": options.disturbance,
+                "dataset": options.dataset_name if index is not None else "",
+                "episode_index": "" if index is None else index,
+                **_row(result),
+            })
+        fh.flush()
+        os.fsync(fh.fileno())
+    run = {
+        "run_id": run_id,
         "command": {
             "mode": options.mode,
             "episodes": options.episodes,
@@ -312,10 +351,51 @@ def write_outputs(out: Path, options: CollectOptions, results: Sequence[Any]) ->
             "disturbance": options.disturbance,
         },
         "summary": summarize(results),
-        "episodes": [r.as_dict() for r in results],
-        "note": "labels are the simulator's suggestion (controller.sim.outcome); humans still label",
+        "episodes": [
+            {**r.as_dict(), "episode_index": index} for r, index in zip(results, indices, strict=True)
+        ],
     }
-    (out / "summary.json").write_text(json.dumps(payload, indent=2) + "\n")
+    summary_path = out / "summary.json"
+    runs = [*_earlier_runs(summary_path), run]
+    payload = {
+        "runs": runs,
+        "total": _totals(runs),
+        "note": "labels are the simulator's suggestion (controller.sim.outcome); humans still label; "
+        "visible_deformation counts episodes with a visible dent (elastic or not), "
+        "irreversible_deformation those whose dent stays",
+    }
+    tmp = summary_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(payload, indent=2) + "\n")
+    os.replace(tmp, summary_path)
+
+
+def _earlier_runs(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):  # unreadable: keep its bytes beside the new file, never lose them
+        path.rename(path.with_name(f"summary.unreadable-{new_run_id()}.json"))
+        return []
+    if isinstance(old, dict) and isinstance(old.get("runs"), list):
+        return old["runs"]
+    if isinstance(old, dict) and "summary" in old:  # the one-run layout of earlier versions
+        return [{"run_id": None, **{k: v for k, v in old.items() if k != "note"}}]
+    return []
+
+
+def _totals(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    summaries = [r.get("summary") or {} for r in runs]
+    counts = {
+        c: sum((s.get("counts") or {}).get(c, 0) for s in summaries) for c in ("stable", "loose", "drop")
+    }
+    return {
+        "runs": len(runs),
+        "episodes": sum(s.get("episodes", 0) for s in summaries),
+        "counts": counts,
+        "irreversible_deformation": sum(s.get("irreversible_deformation", 0) for s in summaries),
+        "visible_deformation": sum(s.get("visible_deformation", 0) for s in summaries),
+    }
 
 
 class DatasetSink:
@@ -384,24 +464,28 @@ def run(args: argparse.Namespace, stream: TextIO | None = None, errors: TextIO |
         return EXIT_FAILED
     if results is None:
         return EXIT_USAGE
+    results, indices = results
     if options.out is not None:
         try:
-            write_outputs(options.out, options, results)
+            write_outputs(options.out, options, results, episode_indices=indices)
         except OSError as exc:
             print(f"reflex-station {COMMAND}: error: cannot write {options.out}: {exc}", file=errors)
             return EXIT_USAGE
         print(
-            f"wrote {options.out / 'episodes.csv'} and {options.out / 'summary.json'} "
+            f"appended to {options.out / 'episodes.csv'} and {options.out / 'summary.json'} "
             f"({time.perf_counter() - started:.1f} s)",
             file=stream or sys.stdout,
         )
     return EXIT_OK
 
 
-def _collect(options: CollectOptions, stream: TextIO | None, errors: TextIO) -> list[Any] | None:
-    """The episodes' results; None (after printing why) when the dataset cannot be opened."""
+def _collect(
+    options: CollectOptions, stream: TextIO | None, errors: TextIO
+) -> tuple[list[Any], list[int] | None] | None:
+    """The episodes' results and dataset episode indices; None (after printing why) when the dataset
+    cannot be opened."""
     if options.out is None:
-        results = collect_episodes(options, stream)
+        return collect_episodes(options, stream), None
     else:
         from storage.episode_recorder import EpisodeRecorder
         from storage.errors import DatasetError
@@ -415,12 +499,16 @@ def _collect(options: CollectOptions, stream: TextIO | None, errors: TextIO) -> 
         except DatasetError as exc:
             print(f"reflex-station {COMMAND}: error: {root}: {exc}", file=errors)
             return None
+        sinks: list[DatasetSink] = []
+
+        def sink(_i: int, runner: Any) -> DatasetSink:
+            sinks.append(DatasetSink(recorder, runner, options))
+            return sinks[-1]
+
         with recorder:
-            results = collect_episodes(
-                options, stream, recorder=lambda i, runner: DatasetSink(recorder, runner, options)
-            )
+            results = collect_episodes(options, stream, recorder=sink)
         print(f"recorded {len(results)} episode(s) into {root}", file=stream or sys.stdout)
-    return results
+    return results, [s.episode_index for s in sinks]
 
 
 def register(subparsers: Any) -> None:

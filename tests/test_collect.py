@@ -61,10 +61,44 @@ def test_collect_runs_episodes_prints_a_table_and_writes_a_summary(tmp_path):
         rows = list(csv.DictReader(fh))
     assert [r["seed"] for r in rows] == ["7", "8"]
     assert all(r["label"] in ("stable", "loose", "drop") for r in rows)
+    assert [r["episode_index"] for r in rows] == ["0", "1"] and len({r["run_id"] for r in rows}) == 1
+    # Visible dents are reported beside the irreversible ones (a loose grasp can dent a cup elastically).
+    dents = sum(r["dent_visible"] == "True" for r in rows)
+    irreversible = sum(r["deformed"] == "True" for r in rows)
+    assert f"deformation: visible dent {dents}, irreversible {irreversible}" in text
     payload = json.loads((out / "summary.json").read_text())
-    assert payload["command"]["mode"] == "reflex" and payload["summary"]["episodes"] == 2
-    assert sum(payload["summary"]["counts"].values()) == 2
-    assert len(payload["episodes"]) == 2
+    run = payload["runs"][0]
+    assert run["command"]["mode"] == "reflex" and run["summary"]["episodes"] == 2
+    assert run["summary"]["visible_deformation"] == dents
+    assert sum(run["summary"]["counts"].values()) == 2
+    assert len(run["episodes"]) == 2
+
+    # A second run into the same folder appends (as the dataset does); the first run's results stay.
+    args = parser.parse_args(["--mode", "manual", "--episodes", "1", "--seed", "20", "--out", str(out)])
+    assert collect.run(args, stream=io.StringIO()) == 0
+    with (out / "episodes.csv").open() as fh:
+        rows2 = list(csv.DictReader(fh))
+    assert rows2[:2] == rows
+    assert rows2[2]["seed"] == "20" and rows2[2]["mode"] == "manual"
+    assert rows2[2]["dataset"] != rows[0]["dataset"] and rows2[2]["episode_index"] == "0"
+    assert rows2[2]["run_id"] != rows[0]["run_id"]
+    payload2 = json.loads((out / "summary.json").read_text())
+    assert payload2["runs"][0] == run and len(payload2["runs"]) == 2
+    assert payload2["total"]["episodes"] == 3 and payload2["total"]["runs"] == 2
+
+
+def test_summary_of_an_earlier_layout_is_kept(tmp_path):
+    out = tmp_path / "old"
+    out.mkdir()
+    (out / "summary.json").write_text(json.dumps({"command": {"mode": "reflex"}, "summary": {"episodes": 4,
+                                                  "counts": {"stable": 4}}, "episodes": []}))
+    (out / "episodes.csv").write_text("seed,label\n1,stable\n")
+    options = collect.CollectOptions("reflex", 0, 0, "plastic_cup", False, out, None, None, True, False)
+    collect.write_outputs(out, options, [], run_id="R")
+    payload = json.loads((out / "summary.json").read_text())
+    assert payload["runs"][0]["summary"]["episodes"] == 4 and payload["runs"][1]["run_id"] == "R"
+    assert payload["total"]["episodes"] == 4
+    assert (out / "episodes.before-R.csv").read_text() == "seed,label\n1,stable\n"
 
 
 def test_recorder_receives_every_frame(tmp_path: Path):
