@@ -160,7 +160,8 @@ def visual_screening(
     if config.require_resolved and unresolved:
         raise ScreeningError(
             f"{len(unresolved)} pool episodes have no final outcome yet: {_describe(unresolved)}; "
-            "finish labeling/adjudication first (or set require_resolved=False)")
+            "finish labeling/adjudication first, or allow unresolved episodes in the pool "
+            "(admin page: untick 'only when every pool episode is resolved'; API: require_resolved=false)")
     eligible = [e for e in ordered if e.consensus is not None and e.consensus.resolved
                 and e.consensus.label is Outcome.STABLE and e.consensus.deformation is False]
     if len(eligible) < config.n:

@@ -71,6 +71,8 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
         reindex(session, root, reader_source(root))
     store = UserStore(data / "users.json")
     tokens = {"annotator": store.add("ann-e2e", "annotator"), "admin": store.add("chief", "admin")}
+    for k in range(4):  # four more annotators, so an episode can reach the five labels of a consensus
+        tokens[f"other{k}"] = store.add(f"ann-other{k}", "annotator")
     app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=data)))
     port = _free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
@@ -129,6 +131,17 @@ def _label(live: Live, episode_id: int):  # type: ignore[no-untyped-def]
         return row, [(e.revision, e.label, e.deformation, e.note) for e in events]
 
 
+def _call(live: Live, who: str, method: str, path: str, body: dict | None = None) -> dict:
+    import urllib.request
+
+    req = urllib.request.Request(live.url + path, method=method,
+                                 data=None if body is None else json.dumps(body).encode(),
+                                 headers={"Authorization": "Bearer " + live.tokens[who],
+                                          "Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=30) as res:
+        return json.load(res)
+
+
 def _episode(live: Live, handle: str) -> tuple[int, int]:
     from storage.index.models import Episode
 
@@ -145,14 +158,19 @@ def test_annotator_labels_an_episode_with_the_keyboard(live: Live) -> None:
             executable_path=str(CHROMIUM),
             args=["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"],
         )
-        page = browser.new_page(viewport={"width": 1500, "height": 950})
+        page = browser.new_page(viewport={"width": 1500, "height": 1000})
         page.set_default_timeout(30_000)
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.goto(live.url + "/label", wait_until="domcontentloaded")
 
-        # Sign in on the page with the annotator's token.
+        # A wrong token is refused in the page's words, not the API's.
         expect(page.locator("#signin")).to_be_visible()
+        page.fill("#token-input", "not-a-real-token")
+        page.press("#token-input", "Enter")
+        expect(page.locator("#signin-error")).to_contain_text("this token is not valid")
+        assert "Authorization" not in page.locator("#signin-error").inner_text()
+        # Sign in on the page with the annotator's token.
         page.fill("#token-input", live.tokens["annotator"])
         page.press("#token-input", "Enter")
         expect(page.locator("#who")).to_have_text("annotator: ann-e2e")
@@ -262,11 +280,28 @@ def test_annotator_labels_an_episode_with_the_keyboard(live: Live) -> None:
             return t.front && t.front.episode !== h && t.front.first_frame_ms !== undefined; }""", arg=handle)
         second = page.evaluate("() => window.labelStats")
         page.keyboard.press("2")
+        page.keyboard.press("f")
+        page.click("#note")
+        page.keyboard.type("second episode note")
+        page.keyboard.press("Escape")
         page.keyboard.press("Enter")
         expect(page.locator("#done")).to_be_visible()
         expect(page.locator("#remaining")).to_have_text("0 to label")
+        # Nothing of the last episode stays on screen once the queue is empty.
+        assert page.locator("#note").input_value() == ""
+        assert not page.locator("#deformation").is_checked()
+        assert not page.locator("#label-loose").get_attribute("class")
+        # The per-annotator episode ids are explained.
+        expect(page.locator("#handle-note")).to_contain_text("every annotator sees different ids")
         page.screenshot(path=str(ARTIFACTS / "label-queue-done.png"))
         assert errors == []
+
+        # Four more annotators label both episodes over the API (loose, drop, stable, stable): five
+        # labels each, so κ has two episodes, too few for a reliable value, which the page says.
+        for k in range(4):
+            while (nxt := _call(live, f"other{k}", "GET", "/api/label/next"))["done"] is False:
+                _call(live, f"other{k}", "PUT", f"/api/label/episodes/{nxt['episode']['handle']}/label",
+                      {"label": ("loose", "drop", "stable", "stable")[k], "deformation": False, "note": ""})
 
         # The admin page shows both labels (not blind) and the audit trail.
         admin = browser.new_page(viewport={"width": 1500, "height": 1000})
@@ -275,9 +310,24 @@ def test_annotator_labels_an_episode_with_the_keyboard(live: Live) -> None:
         expect(admin.locator("#episode-table tbody tr")).to_have_count(2)
         expect(admin.locator("#agreement-table tbody tr").first).to_contain_text("overall")
         admin.locator(f"#episode-table tbody tr[data-episode='{episode_id}']").click()
-        expect(admin.locator("#detail-history tbody tr")).to_have_count(2)
+        expect(admin.locator("#detail-history tbody tr")).to_have_count(6)  # 2 revisions + 4 others
         expect(admin.locator("#detail-title")).to_contain_text("manual")
-        admin.screenshot(path=str(ARTIFACTS / "label-admin.png"), full_page=True)
+        expect(admin.locator("#agreement-table tbody tr").first.locator(".kappa")).to_contain_text(
+            "only 2 episodes: too few for a reliable κ")
+        admin.screenshot(path=str(ARTIFACTS / "label-admin.png"))
+        # The screening refusal names the page's own option, which the page offers.
+        admin.select_option("#screen-kind", "visual")
+        admin.locator("#screen-export").uncheck()
+        admin.click("#screen-submit")
+        expect(admin.locator("#screen-result")).to_contain_text("refused", timeout=30_000)
+        result = admin.locator("#screen-result").inner_text()
+        # The second episode has 2 loose, 2 stable, 1 drop: no 3-of-5 majority, it awaits adjudication.
+        assert "no final outcome" in result and "only when every pool episode is resolved" in result
+        assert "require_resolved=False" not in result
+        admin.locator("#screen-resolved").uncheck()
+        admin.click("#screen-submit")
+        expect(admin.locator("#screen-result")).not_to_contain_text("no final outcome", timeout=30_000)
+        admin.screenshot(path=str(ARTIFACTS / "label-admin-screening.png"))
         assert errors == []
         browser.close()
 

@@ -17,12 +17,16 @@ def _token(request: Request) -> str | None:
 
 
 def principal(request: Request) -> Principal:
-    who = request.app.state.auth.resolve(_token(request))
+    token = _token(request)
+    who = request.app.state.auth.resolve(token)
     if who is None:
         raise HTTPException(
             401,
-            "authentication required: send 'Authorization: Bearer <token>' "
-            "(create one with `reflex-station users add NAME --role ROLE`)",
+            # Worded for the person at the page; the API's mechanics are in docs/server.md.
+            "this token is not valid (mistyped, or its user was removed): sign in with a current token"
+            if token
+            else "sign in first: this station needs a token (an admin creates one with "
+            "`reflex-station users add NAME --role ROLE`)",
             headers={"WWW-Authenticate": "Bearer"},
         )
     return who

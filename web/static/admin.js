@@ -60,6 +60,14 @@ $("sign-out").addEventListener("click", () => { localStorage.removeItem(TOKEN_KE
 
 // --- agreement -----------------------------------------------------------------------------------------
 
+// Fleiss' κ over a handful of episodes is dominated by chance: with one episode it only says whether
+// that episode's five labels agreed. Below this many fully labeled episodes the page says so.
+const KAPPA_MIN_EPISODES = 10;
+function kappaCaveat(n) {
+  if (n >= KAPPA_MIN_EPISODES) return "";
+  return " (only " + n + " episode" + (n === 1 ? "" : "s") + ": too few for a reliable κ, read it as a hint)";
+}
+
 async function refreshAgreement() {
   const a = await api("GET", "/admin/agreement" + datasetQuery());
   const rule = a.consensus_rule;
@@ -73,7 +81,7 @@ async function refreshAgreement() {
     const f = s.fleiss;
     const shares = ["stable", "loose", "drop"].map((c) => fmt(s.class_shares[c], 2)).join(" / ");
     const perClass = ["stable", "loose", "drop"].map((c) => fmt(f.category_kappa[c], 2)).join(" / ");
-    const kappa = s.kappa === null ? "— (" + s.kappa_reason + ")" : fmt(s.kappa);
+    const kappa = s.kappa === null ? "— (" + s.kappa_reason + ")" : fmt(s.kappa) + kappaCaveat(s.rated_episodes);
     body.append(row([td(s.scope), td(String(s.episodes)), td(String(s.rated_episodes)), td(kappa, "kappa"),
       td(fmt(s.raw_agreement)), td(fmt(f.expected)), td(shares), td(perClass),
       td(String(s.statuses.pending)), td(String(s.statuses.consensus)),
@@ -177,7 +185,10 @@ $("screen-form").addEventListener("submit", async (ev) => {
     export: $("screen-export").checked };
   if ($("screen-mode").value) body.mode = $("screen-mode").value;
   if ($("screen-output").value.trim()) body.output_name = $("screen-output").value.trim();
-  if (kind === "visual") { body.method = $("screen-method").value; body.seed = parseInt($("screen-seed").value, 10); }
+  if (kind === "visual") {
+    body.method = $("screen-method").value; body.seed = parseInt($("screen-seed").value, 10);
+    body.require_resolved = $("screen-resolved").checked;
+  }
   $("screen-submit").disabled = true;
   $("screen-result").textContent = "running " + kind + " screening" + (body.export ? " and exporting (re-encodes the videos)…" : "…");
   try {

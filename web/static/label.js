@@ -150,6 +150,10 @@ async function loadNext() {
     $("done").hidden = false;
     $("player").hidden = true;
     setChoice(null);
+    // Nothing of the last episode stays on screen: its note and deformation tick belonged to it.
+    $("deformation").checked = false;
+    $("note").value = "";
+    $("status").textContent = "";
     $("episode-tag").textContent = "";
     updateSubmit();
     return;
