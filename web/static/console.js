@@ -10,14 +10,20 @@ const wsBase = (location.protocol === "https:" ? "wss://" : "ws://") + location.
 const tokenQuery = token ? "token=" + encodeURIComponent(token) : "";
 
 const HISTORY_S = 10;           // F_n plot window
+const VIDEO_WINDOW_S = 5;       // frame rates are counted over this window of wall time
+const LATENCY_WINDOW_S = 10;    // telemetry latency percentiles over this window
+const STALE_AFTER_S = 2;        // no telemetry for this long: the badge says so (a busy page or server)
 const state = {
   samples: [],                  // {t, l, r, m, slip}
   thresholds: null,
   latest: null,
   slipCount: 0,
-  latencies: [],
-  video: {},                    // stream -> {frames, t0, latencyMs}
+  latencies: [],                // {at: receipt wall s, ms}
+  video: {},                    // stream -> {arrivals: [performance.now() ms], latencyMs}
   session: null,
+  socketOpen: false,
+  lastSampleAt: 0,              // performance.now() of the newest telemetry sample
+  stopping: null,               // {episode, since} while this page's Stop & save is in flight
 };
 
 function toast(msg, err) {
@@ -48,20 +54,42 @@ async function api(method, path, body) {
 
 function connectTelemetry() {
   const ws = new WebSocket(wsBase + "/ws/telemetry" + (tokenQuery ? "?" + tokenQuery : ""));
-  ws.onopen = () => { $("conn").textContent = "live"; $("conn").className = "badge ok"; };
+  ws.onopen = () => { state.socketOpen = true; renderConnection(); };
   ws.onclose = () => {
-    $("conn").textContent = "offline"; $("conn").className = "badge bad";
+    state.socketOpen = false;
+    renderConnection();
     setTimeout(connectTelemetry, 1000);
   };
   ws.onmessage = (ev) => onTelemetry(JSON.parse(ev.data));
 }
 
+// One badge for the telemetry link: live (a sample within STALE_AFTER_S), no data for N s (socket open
+// but nothing arrives: server or page busy), or offline (socket closed, reconnecting every second).
+function renderConnection() {
+  const el = $("conn");
+  const age = (performance.now() - state.lastSampleAt) / 1000;
+  if (!state.socketOpen && !state.lastSampleAt) { el.textContent = "connecting…"; el.className = "badge"; return; }
+  if (!state.socketOpen) { el.textContent = "offline, reconnecting"; el.className = "badge bad"; return; }
+  if (!state.lastSampleAt || age > STALE_AFTER_S) {
+    el.textContent = state.lastSampleAt ? `no data for ${fmt(age, 0)} s` : "connected, waiting for data";
+    el.className = "badge warn";
+    return;
+  }
+  el.textContent = "live";
+  el.className = "badge ok";
+}
+
+// p-th percentile (0..1) of a sorted array; null when it is empty.
+function percentile(sorted, p) {
+  if (!sorted.length) return null;
+  return sorted[Math.min(sorted.length - 1, Math.floor(p * sorted.length))];
+}
+
 function onTelemetry(s) {
   const now = Date.now() / 1000;
-  if (s.tick_wall_s) {
-    state.latencies.push(1000 * (now - s.tick_wall_s));
-    if (state.latencies.length > 100) state.latencies.shift();
-  }
+  state.lastSampleAt = performance.now();
+  if (s.tick_wall_s) state.latencies.push({ at: now, ms: 1000 * (now - s.tick_wall_s) });
+  while (state.latencies.length && state.latencies[0].at < now - LATENCY_WINDOW_S) state.latencies.shift();
   state.latest = s;
   state.thresholds = s.thresholds;
   const slip = s.slip.left || s.slip.right;
@@ -84,42 +112,105 @@ function renderNumbers(s) {
   $("command-value").textContent = `${fmt(s.gripper.command_mm, 1)} mm (${s.action})`;
   $("slip-count").textContent = String(state.slipCount);
   if (s.events.length) $("events").textContent = s.events.join(", ");
-  $("loop-hz").textContent = `${fmt(s.loop.hz, 1)} Hz (step ${s.step})`;
-  $("loop-jitter").textContent = `${fmt(s.loop.jitter_ms, 1)} ms / ${fmt(s.loop.worst_deviation_ms, 1)} ms`;
+  $("loop-hz").textContent = s.loop.hz === null ? "—" : `${fmt(s.loop.hz, 1)} Hz (step ${s.step})`;
+  $("loop-jitter").textContent = s.loop.jitter_ms === null ? "—" : `${fmt(s.loop.jitter_ms, 1)} ms / ${fmt(s.loop.worst_deviation_ms, 1)} ms`;
   $("loop-overruns").textContent = String(s.loop.overruns);
   const d = s.dropped;
   $("dropped").textContent = `recorder refused ${d.recording_refused}, skipped ${d.recording_skipped}, telemetry skipped ${d.telemetry_pump}`;
-  const lat = state.latencies.slice().sort((a, b) => a - b);
-  if (lat.length) $("telemetry-latency").textContent = `p50 ${fmt(lat[Math.floor(lat.length / 2)], 1)} ms`;
+  renderLatency();
+}
+
+function renderLatency() {
+  const now = Date.now() / 1000;
+  while (state.latencies.length && state.latencies[0].at < now - LATENCY_WINDOW_S) state.latencies.shift();
+  const lat = state.latencies.map((x) => x.ms).sort((a, b) => a - b);
+  $("telemetry-latency").textContent = lat.length < 2 ? "—" :
+    `p50 ${fmt(percentile(lat, 0.5), 1)} ms, p95 ${fmt(percentile(lat, 0.95), 1)} ms (${lat.length} samples)`;
+}
+
+const SAFETY_TEXT = { armed: "ARMED", disarmed: "DISARMED", estop: "E-STOP", fault: "FAULT" };
+
+// Why a control is refused now (its tooltip), or "" when it may be used.
+function refusal(s, what) {
+  const rec = s.recording, saving = s.saving || state.stopping, sc = s.scripted;
+  const latched = s.estopped ? "refused while the emergency stop is latched: press Re-arm first" : "";
+  switch (what) {
+    case "arm": return s.armed && !s.estopped ? "already armed" : "";
+    case "disarm": return s.armed ? "" : "not armed";
+    case "mode": return rec ? "one episode has one mode: stop the recording first" : sc ? "the scripted operator is running" : saving ? "saving the episode…" : "";
+    case "gripper": return latched || (s.mode !== "manual" ? "manual mode only (the reflex owns the gripper)" : !s.armed ? "arm first" : sc ? "the scripted operator is using the buttons" : "");
+    case "record": return latched || (rec ? "already recording" : saving ? "saving the episode…" : "");
+    case "stop": return !rec ? "not recording" : saving ? "saving the episode…" : "";
+    case "reset": return latched || (rec ? "stop or discard the recording first" : sc ? "the scripted operator is running" : saving ? "saving the episode…" : "");
+    case "scripted": return latched || (sc ? "already running" : rec ? "a recording is open" : saving ? "saving the episode…" : "");
+    case "leader": return latched || (sc ? "the scripted operator drives the leader" : "");
+  }
+  return "";
+}
+
+function gate(id, s, what) {
+  const why = refusal(s, what);
+  const el = $(id);
+  el.disabled = !!why;
+  el.title = why || el.dataset.help || "";
 }
 
 function applySession(s) {
   if (!s) return;
   state.session = s;
-  for (const b of document.querySelectorAll("#mode-switch button")) b.classList.toggle("on", b.dataset.mode === s.mode);
-  const manual = s.mode === "manual";
-  $("grip-close").disabled = !manual || !s.armed;
-  $("grip-open").disabled = !manual || !s.armed;
-  $("arm").textContent = s.estopped ? "Re-arm (after e-stop)" : "Arm";
-  $("arm").classList.toggle("primary", !s.armed);
-  $("disarm").disabled = !s.armed;
+  for (const b of document.querySelectorAll("#mode-switch button")) {
+    b.classList.toggle("on", b.dataset.mode === s.mode);
+    gate(b.id, s, "mode");
+  }
+  const safety = (s.safety && s.safety.state) || (s.estopped ? "estop" : s.armed ? "armed" : "disarmed");
+  const badge = $("safety");
+  badge.textContent = SAFETY_TEXT[safety] || safety;
+  badge.className = "safety safety-" + safety;
+  badge.title = (s.safety && s.safety.reason) || "robot safety state";
+  $("safety-reason").textContent = (s.safety && s.safety.reason) || "";
+  const mb = $("mode-badge");
+  mb.textContent = (s.mode || "—").toUpperCase() + " mode";
+  mb.className = "mode-badge mode-" + s.mode;
+  document.body.classList.toggle("estopped", !!s.estopped);
+  gate("grip-close", s, "gripper");
+  gate("grip-open", s, "gripper");
+  $("arm").textContent = s.estopped ? "Re-arm (clears E-STOP)" : safety === "fault" ? "Re-arm (clears fault)" : s.armed ? "Armed" : "Arm";
+  gate("arm", s, "arm");
+  if (safety === "fault") $("arm").disabled = false;
+  $("arm").classList.toggle("primary", !s.armed || !!s.estopped);
+  gate("disarm", s, "disarm");
   const rec = s.recording;
   const rs = $("rec-state");
-  if (rec) {
-    rs.textContent = `● REC episode ${rec.episode_index} — ${fmt(rec.elapsed_s, 1)} s, ${rec.frames} frames`;
+  const saving = s.saving || state.stopping;
+  if (saving) {
+    const since = s.saving ? (Date.now() / 1000 - s.saving.since_wall_s) : (performance.now() - state.stopping.since) / 1000;
+    rs.textContent = `saving episode ${saving.episode_index}… ${fmt(Math.max(0, since), 0)} s (writing the videos)`;
+    rs.className = "saving";
+  } else if (rec) {
+    // Two clocks: the recorded time is frames / 30 fps (how the episode plays back; the simulated
+    // world's time), the wall time is how long it has been open. They differ when the simulator runs
+    // slower than real time on a busy machine (the real-time factor in Health).
+    rs.textContent = `● REC episode ${rec.episode_index} — ${rec.frames} frames = ${fmt(rec.recorded_s, 1)} s recorded ` +
+      `(dataset clock) · ${fmt(rec.wall_elapsed_s, 1)} s wall`;
     rs.className = "on";
   } else {
     rs.textContent = "not recording";
     rs.className = "";
   }
-  $("rec-start").disabled = !!rec;
-  $("rec-stop").disabled = !rec;
-  $("rec-discard").disabled = !rec;
+  gate("rec-start", s, "record");
+  gate("rec-stop", s, "stop");
+  gate("rec-discard", s, "stop");
+  gate("reset", s, "reset");
+  gate("scripted", s, "scripted");
+  const leaderWhy = refusal(s, "leader");
+  for (const input of document.querySelectorAll("#leader-sliders input")) input.disabled = !!leaderWhy;
+  $("leader-sliders").title = leaderWhy;
+  const rtf = s.sim && s.sim.real_time_factor;
+  $("sim-rtf").textContent = rtf === null || rtf === undefined ? "—" : `${fmt(rtf, 2)}× real time` + (rtf < 0.9 ? " (slower than real time: the machine is busy)" : "");
   const prev = Number($("ep-count").textContent);
   $("ep-count").textContent = String(s.episodes_saved);
   if (s.episodes_saved !== prev) loadEpisodes();
   const sc = s.scripted;
-  $("scripted").disabled = !!sc;
   $("scripted-state").textContent = sc ? `scripted operator: ${sc.phase}` :
     (s.last_scripted ? `last run: ${s.last_scripted.finished ? "finished" : "stopped"}${s.last_scripted.outcome ? " (" + s.last_scripted.outcome + ")" : ""}` : "");
   if (s.devices) {
@@ -211,8 +302,8 @@ function connectVideo() {
     const buf = ev.data, n = new DataView(buf).getUint32(0, true);
     const header = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n)));
     const name = header.stream;
-    const v = state.video[name] || (state.video[name] = { frames: 0, t0: performance.now(), latencyMs: 0 });
-    v.frames += 1;
+    const v = state.video[name] || (state.video[name] = { arrivals: [], latencyMs: 0 });
+    v.arrivals.push(performance.now());
     v.latencyMs = 1000 * (Date.now() / 1000 - header.t_encoded_wall_s);
     if (busy[name]) return;     // still decoding the previous frame: drop this one (latest wins)
     busy[name] = true;
@@ -224,15 +315,27 @@ function connectVideo() {
     }, () => { busy[name] = false; });
   };
   ws.onclose = () => setTimeout(connectVideo, 1000);
-  setInterval(() => {
-    const parts = [];
-    for (const [name, v] of Object.entries(state.video)) {
-      const dt = (performance.now() - v.t0) / 1000;
-      parts.push(`${name} ${fmt(v.frames / dt, 0)} fps`);
-      v.frames = 0; v.t0 = performance.now();
-    }
-    $("video-stats").textContent = parts.join(", ");
-  }, 2000);
+}
+
+// Frames received per stream over the last VIDEO_WINDOW_S of wall time: (n - 1) intervals over the span
+// between the first and last arrival, "—" with fewer than two frames or under a second of span.
+function videoRate(arrivals, nowMs) {
+  while (arrivals.length && arrivals[0] < nowMs - 1000 * VIDEO_WINDOW_S) arrivals.shift();
+  if (arrivals.length < 2) return null;
+  const spanS = (arrivals[arrivals.length - 1] - arrivals[0]) / 1000;
+  if (spanS < 1) return null;
+  // A stream that stopped: its last frame is old, count the gap since then too.
+  return (arrivals.length - 1) / Math.max(spanS, (nowMs - arrivals[0]) / 1000);
+}
+
+function renderVideoStats() {
+  const nowMs = performance.now();
+  const parts = STREAMS.map((name) => {
+    const v = state.video[name];
+    const rate = v ? videoRate(v.arrivals, nowMs) : null;
+    return `${name} ${rate === null ? "—" : fmt(rate, 0) + " fps"}`;
+  });
+  $("video-stats").textContent = parts.join(", ");
 }
 
 // --- controls ---------------------------------------------------------------------------------
@@ -260,6 +363,7 @@ function slider(label, min, max, step, value, onInput) {
 }
 
 function sendLeader() {
+  if (state.session && refusal(state.session, "leader")) return;   // refused anyway; the tooltip says why
   if (leaderTimer) return;      // at most ~20 updates per second
   leaderTimer = setTimeout(() => {
     leaderTimer = null;
@@ -277,7 +381,7 @@ function onKey(ev) {
   if (k === "c") return press("close");
   if (k === "o") return press("open");
   if (k === "r" && !ev.ctrlKey) return startRecording();
-  if (ev.shiftKey && k === "s") return api("POST", "/recording/stop").catch(() => {});
+  if (ev.shiftKey && k === "s") return stopAndSave();
   if (KEYS[k] && leader && state.session && !state.session.scripted) {
     const [i, d] = KEYS[k];
     if (i < 5) leader.joints_rad[i] = Math.max(-3.14, Math.min(3.14, leader.joints_rad[i] + d));
@@ -289,7 +393,19 @@ function onKey(ev) {
 }
 
 function press(dir) { return api("POST", "/gripper/" + dir, { steps: 1 }).catch(() => {}); }
-function estop() { return api("POST", "/session/estop").then(() => toast("EMERGENCY STOP — arm to resume", true)).catch(() => {}); }
+function estop() { return api("POST", "/session/estop").then(() => toast("EMERGENCY STOP latched — press Re-arm to resume", true)).catch(() => {}); }
+function stopAndSave() {
+  const rec = state.session && state.session.recording;
+  if (!rec || state.stopping) return Promise.resolve();
+  state.stopping = { episode_index: rec.episode_index, since: performance.now() };
+  applySession(state.session);
+  return api("POST", "/recording/stop").then((r) => {
+    const e = r.episode;
+    toast(`saved episode ${e.episode_index}: ${e.frames} frames = ${fmt(e.duration_s, 2)} s recorded (dataset clock), ` +
+      `${fmt(e.wall_duration_s, 1)} s wall`);
+  }).catch(() => {}).finally(() => { state.stopping = null; if (state.session) applySession(state.session); });
+}
+
 function startRecording() {
   return api("POST", "/recording/start", { task: $("task").value }).then((r) => toast(`recording episode ${r.episode_index}`)).catch(() => {});
 }
@@ -299,36 +415,104 @@ async function loadEpisodes() {
   if (!data) return;
   const body = $("episode-table").querySelector("tbody");
   body.innerHTML = data.episodes.map((e) => `<tr data-episode="${e.episode_index}"><td>${e.episode_index}</td><td>${e.mode}</td>` +
-    `<td>${escapeHtml(e.object)}</td><td>${e.length_frames}</td><td>${e.suggested_outcome || "—"}</td><td>${escapeHtml(e.task)}</td></tr>`).join("");
+    `<td>${escapeHtml(e.object)}</td><td>${e.length_frames}</td><td>${e.duration_s === null || e.duration_s === undefined ? "—" : fmt(e.duration_s, 2) + " s"}</td>` +
+    `<td>${e.suggested_outcome || "—"}</td><td>${escapeHtml(e.task)}</td></tr>`).join("");
 }
 
-// --- 3D view (viser on its own loopback-only port, embedded in an iframe) ----------------------
+// --- 3D view (viser on its own loopback-only port, embedded in an iframe on demand) -----------------
 
 const LOOPBACK = ["127.0.0.1", "localhost", "[::1]"];
 
+// The renderer behind WebGL, or null without WebGL. Software rasterizers (SwiftShader, llvmpipe) draw
+// viser's scene on the CPU: measured on a 2-core machine, that stalled this page's main thread for up to
+// 55 s, so the view then loads only when asked for.
+function webglRenderer() {
+  try {
+    const gl = document.createElement("canvas").getContext("webgl");
+    if (!gl) return null;
+    const ext = gl.getExtension("WEBGL_debug_renderer_info");
+    const name = String(gl.getParameter(ext ? ext.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+    const lose = gl.getExtension("WEBGL_lose_context");
+    if (lose) lose.loseContext();
+    return name;
+  } catch (e) { return null; }
+}
+
+const SOFTWARE_GL = /swiftshader|llvmpipe|softpipe|software|basic render/i;
+
+// The iframe's address: the other loopback name than the page's own (127.0.0.1 <-> localhost), so the
+// browser treats it as another site and runs it in its own process (site isolation): the 3D view's
+// rendering cannot block this page's main thread.
+// With a software renderer the scene is drawn at half resolution (viser's fixedDpr): a quarter of the
+// pixels for the CPU to rasterize on every scene update.
+function viewerUrl(port, software) {
+  const other = location.hostname === "localhost" ? "127.0.0.1" : "localhost";
+  return `http://${other}:${port}/` + (software ? "?fixedDpr=0.5" : "");
+}
+
+const viewer3d = { info: null, loaded: false, software: false };
+
 function setupViewer(v) {
-  const box = $("view3d");
+  viewer3d.info = v;
+  const note = $("view3d-note");
   if (!v.enabled || !v.running) {
-    box.textContent = v.enabled
+    note.textContent = v.enabled
       ? `3D view did not start: ${v.error || "unknown reason"}`
       : "3D view disabled on this server (start it with `reflex-station serve --viewer-port N`; 0 disables it)";
     $("view3d-box").classList.add("disabled");
     return;
   }
-  // viser has no authentication, so it listens on 127.0.0.1 only: reachable from the station computer.
-  const host = LOOPBACK.includes(location.hostname) ? location.hostname : "127.0.0.1";
-  const url = `http://${host}:${v.port}/`;
   const link = $("view3d-link");
-  link.href = url;
+  link.href = `http://${LOOPBACK.includes(location.hostname) ? location.hostname : "127.0.0.1"}:${v.port}/`;
   link.hidden = false;
+  // viser has no authentication, so it listens on 127.0.0.1 only: reachable from the station computer.
   if (!LOOPBACK.includes(location.hostname)) {
-    box.textContent = `3D view is served on the station computer only (${v.url}); open it there or through an SSH tunnel`;
+    note.textContent = `3D view is served on the station computer only (${v.url}); open it there or through an SSH tunnel`;
     return;
   }
+  const renderer = webglRenderer();
+  const software = renderer === null || SOFTWARE_GL.test(renderer);
+  viewer3d.software = software;
+  $("view3d-show").hidden = false;
+  $("view3d-show").onclick = showViewer;
+  $("view3d-hide").onclick = hideViewer;
+  if (software) {
+    note.textContent = renderer === null
+      ? "This browser has no WebGL; the 3D view may not draw. "
+      : `This browser draws WebGL in software (${renderer}), which makes the 3D view slow and the machine busy; it loads only when you ask. `;
+    $("view3d-box").classList.add("collapsed");
+  } else {
+    showViewer();
+  }
+}
+
+function showViewer() {
+  const v = viewer3d.info;
+  if (!v || viewer3d.loaded) return;
   const frame = document.createElement("iframe");
-  frame.src = url;
+  frame.src = viewerUrl(v.port, viewer3d.software);
   frame.title = "3D view of the arm and cup";
-  box.replaceChildren(frame);
+  frame.id = "view3d-frame";
+  $("view3d").replaceChildren(frame);
+  $("view3d-box").classList.remove("collapsed");
+  $("view3d-hide").hidden = false;
+  viewer3d.loaded = true;
+}
+
+function hideViewer() {
+  const note = document.createElement("span");
+  note.id = "view3d-note";
+  note.textContent = "3D view hidden. ";
+  const button = document.createElement("button");
+  button.id = "view3d-show";
+  button.className = "primary";
+  button.dataset.testid = "view3d-show";
+  button.textContent = "Show 3D view";
+  button.onclick = showViewer;
+  $("view3d").replaceChildren(note, button);
+  $("view3d-box").classList.add("collapsed");
+  $("view3d-hide").hidden = true;
+  viewer3d.loaded = false;
 }
 
 async function init() {
@@ -345,7 +529,7 @@ async function init() {
   $("grip-close").onclick = () => press("close");
   $("grip-open").onclick = () => press("open");
   $("rec-start").onclick = startRecording;
-  $("rec-stop").onclick = () => api("POST", "/recording/stop").then((r) => toast(`saved episode ${r.episode.episode_index} (${r.episode.frames} frames)`)).catch(() => {});
+  $("rec-stop").onclick = stopAndSave;
   $("rec-discard").onclick = () => api("POST", "/recording/discard").then(() => toast("episode discarded")).catch(() => {});
   $("reset").onclick = () => api("POST", "/sim/reset", { object: $("object").value, disturbance: $("disturbance").checked })
     .then(() => api("GET", "/sim/leader").then(buildSliders)).catch(() => {});
@@ -355,9 +539,10 @@ async function init() {
   document.addEventListener("keydown", onKey);
   buildSliders(await api("GET", "/sim/leader"));
   loadEpisodes();
-  api("GET", "/viewer").then(setupViewer).catch(() => { $("view3d").textContent = "3D view unavailable"; });
+  api("GET", "/viewer").then(setupViewer).catch(() => { $("view3d-note").textContent = "3D view unavailable"; });
   connectTelemetry();
   connectVideo();
+  setInterval(() => { renderConnection(); renderVideoStats(); renderLatency(); }, 500);
   requestAnimationFrame(frameLoop);
 }
 
