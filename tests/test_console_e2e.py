@@ -319,7 +319,10 @@ def test_3d_view_loads_on_demand_and_the_page_stays_responsive(server_url: str) 
     print(json.dumps(figures, indent=2))
     # Before: with the view embedded in the page's own process the main thread stalled up to 55 s and
     # clicks timed out at 30 s. Bounds loose enough for a loaded 2-core machine, far below that.
+    # The page's own main thread (what stalled): its worst stall and how late its key handler ran.
+    assert with_view["main_thread_max_stall_ms"] < 5_000, figures
+    assert with_view["handler_delay_p95_ms"] < 1_000, figures
+    # The whole input path (browser process → renderer → ack), which also waits for a busy CPU.
+    assert with_view["round_trip_p95_ms"] < 5_000, figures
+    assert with_view["round_trip_max_ms"] < 15_000, figures
     assert processes, "the 3D view's iframe should run in its own renderer process"
-    assert with_view["round_trip_p95_ms"] < 3_000, figures
-    assert with_view["round_trip_max_ms"] < 10_000, figures
-    assert with_view["main_thread_max_stall_ms"] < 10_000, figures
