@@ -455,7 +455,7 @@ class StationRuntime:
                 return out
             self._lock.acquire()
         try:
-            out = self._session_state_locked()
+            out = self._snapshot()
             self._last_session = out
             return out
         finally:
@@ -496,68 +496,69 @@ class StationRuntime:
             return {"state": "fault", "reason": reason}
         return {"state": "armed" if self._armed else "disarmed", "reason": None}
 
-    def _session_state_locked(self) -> dict[str, Any]:
-        rig = self._rig
-        rec = self._recording
-        writer_status = None
-        if rec is not None and self._writer is not None:
-            writer_status = self._writer.recording_status()
-        scripted = self._scripted
-        out: dict[str, Any] = {
-            "running": rig is not None and self._started,
-            "mode": self._mode.value,
-            "armed": self._armed,
-            "estopped": self._estopped,
-            "scripted": None
-            if scripted is None
-            else {"phase": scripted.phase.value, "record": self._scripted_record},
-            "last_scripted": self._last_scripted,
-            "scene": None
-            if rig is None
-            else {
-                "seed": rig.seed,
-                "object": rig.object_name,
-                "disturbance": rig.disturbance,
-                "used": self._scene_used,
-                "cup_mode": rig.station.world.mode.value,
-            },
-            "episodes_saved": self._episodes_saved,
-            "last_episode": self._last_episode,
-            "recording": None,
-            "errors": list(self._errors),
-            "safety": self._safety(rig),
-            "saving": self._saving,
-            "busy": False,
-            "sim": {
-                "real_time_factor": self.real_time_factor(),
-                "window_s": 5.0,
-                "t_s": None if rig is None else rig.station.now_s,
-            },
-        }
-        if rec is not None:
-            out["recording"] = {
-                "episode_index": rec["episode_index"],
-                "task": rec["task"],
-                "mode": rec["mode"],
-                "elapsed_s": self._wall() - rec["started_wall_s"],
-                "wall_elapsed_s": self._wall() - rec["started_wall_s"],
-                "sim_elapsed_s": None if rig is None else rig.station.now_s - rec["started_sim_s"],
-                "recorded_s": rec["frames"] / self.config.teleop_hz,
-                "frames": rec["frames"],
-                "refused": writer_status.refused_frames if writer_status is not None else 0,
-                "skipped": rec["skipped"],
+    def _snapshot(self) -> dict[str, Any]:
+        with self._lock:  # reentrant: session_state holds it already
+            rig = self._rig
+            rec = self._recording
+            writer_status = None
+            if rec is not None and self._writer is not None:
+                writer_status = self._writer.recording_status()
+            scripted = self._scripted
+            out: dict[str, Any] = {
+                "running": rig is not None and self._started,
+                "mode": self._mode.value,
+                "armed": self._armed,
+                "estopped": self._estopped,
+                "scripted": None
+                if scripted is None
+                else {"phase": scripted.phase.value, "record": self._scripted_record},
+                "last_scripted": self._last_scripted,
+                "scene": None
+                if rig is None
+                else {
+                    "seed": rig.seed,
+                    "object": rig.object_name,
+                    "disturbance": rig.disturbance,
+                    "used": self._scene_used,
+                    "cup_mode": rig.station.world.mode.value,
+                },
+                "episodes_saved": self._episodes_saved,
+                "last_episode": self._last_episode,
+                "recording": None,
+                "errors": list(self._errors),
+                "safety": self._safety(rig),
+                "saving": self._saving,
+                "busy": False,
+                "sim": {
+                    "real_time_factor": self.real_time_factor(),
+                    "window_s": 5.0,
+                    "t_s": None if rig is None else rig.station.now_s,
+                },
             }
-        if rig is not None:
-            stats = rig.loop.stats
-            out["loop"] = {
-                "running": rig.loop.running,
-                "overruns": stats.overruns,
-                "ticks": stats.ticks,
-                "error": None if rig.loop.error is None else repr(rig.loop.error),
-                "actuation_refused": rig.actuation_refused,
-            }
-            out["devices"] = self._devices(rig)
-        return out
+            if rec is not None:
+                out["recording"] = {
+                    "episode_index": rec["episode_index"],
+                    "task": rec["task"],
+                    "mode": rec["mode"],
+                    "elapsed_s": self._wall() - rec["started_wall_s"],
+                    "wall_elapsed_s": self._wall() - rec["started_wall_s"],
+                    "sim_elapsed_s": None if rig is None else rig.station.now_s - rec["started_sim_s"],
+                    "recorded_s": rec["frames"] / self.config.teleop_hz,
+                    "frames": rec["frames"],
+                    "refused": writer_status.refused_frames if writer_status is not None else 0,
+                    "skipped": rec["skipped"],
+                }
+            if rig is not None:
+                stats = rig.loop.stats
+                out["loop"] = {
+                    "running": rig.loop.running,
+                    "overruns": stats.overruns,
+                    "ticks": stats.ticks,
+                    "error": None if rig.loop.error is None else repr(rig.loop.error),
+                    "actuation_refused": rig.actuation_refused,
+                }
+                out["devices"] = self._devices(rig)
+            return out
 
     def _devices(self, rig: _Rig) -> dict[str, Any]:
         st = rig.station
