@@ -99,6 +99,15 @@ class PiperFollower:
         self._enabled = False
         self._disconnect_port()
 
+    def reconnect(self) -> None:
+        """After a fault: keep the SDK's port when feedback flows again (cable back, bus-off
+        recovered by the kernel's ``restart-ms``), else reopen it. The arm comes back disabled."""
+        if self._piper is not None and self._feedback_age_s() <= self.config.feedback_timeout_s:
+            self._enabled = all(self._piper.GetArmEnableStatus())
+            return
+        self.close()
+        self.connect()
+
     def _disconnect_port(self) -> None:
         piper, self._piper = self._piper, None
         if piper is not None:
