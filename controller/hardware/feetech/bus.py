@@ -57,7 +57,10 @@ class FeetechBus:
             return
         try:
             self._serial = serial.Serial(
-                self.config.port, self.config.baudrate, timeout=0, write_timeout=self.config.timeout_s
+                self.config.port,
+                self.config.baudrate,
+                timeout=0,
+                write_timeout=max(0.1, 5 * self.config.timeout_s),  # a busy host can delay a pty write
             )
         except (serial.SerialException, OSError) as exc:
             raise ServoBusError(self.name, f"cannot open {self.config.port}: {exc}") from exc
@@ -116,6 +119,7 @@ class FeetechBus:
                     return {sid: values[sid] for sid in servo_ids}
                 except PacketError as exc:
                     last_error = str(exc)
+                    self._drain()
                 except TimeoutError as exc:
                     missing = [sid for sid in servo_ids if sid not in values]
                     last_error = f"{exc} (no reply from id {', '.join(map(str, missing))})"
@@ -133,6 +137,7 @@ class FeetechBus:
                     reply = self._receive(time.monotonic() + self.config.timeout_s)
                 except (PacketError, TimeoutError) as exc:
                     last_error = str(exc)
+                    self._drain()
                     continue
             if reply.servo_id != servo_id or len(reply.data) != size:
                 self.corrupt_replies += 1
@@ -160,6 +165,18 @@ class FeetechBus:
             port.write(packet)
         except OSError as exc:  # SerialException is an OSError: unplugged adapter
             raise ServoBusError(self.name, f"write to {self.config.port} failed: {exc}") from exc
+
+    def _drain(self, quiet_s: float = 0.002) -> None:
+        """Let the rest of a failed exchange arrive and drop it, so a retry starts on a quiet line."""
+        port = self._port()
+        end = time.monotonic() + self.config.timeout_s
+        try:
+            port.timeout = quiet_s
+            while time.monotonic() < end and port.read(4096):
+                pass
+        except OSError as exc:
+            raise ServoBusError(self.name, f"read from {self.config.port} failed: {exc}") from exc
+        self._rx.clear()
 
     def _receive(self, deadline: float) -> StatusPacket:
         port = self._port()
