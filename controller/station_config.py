@@ -7,7 +7,7 @@ station without hardware. Example::
     follower = "sim"        # or "piper" (SocketCAN, piper-sdk)
     leader = "sim"          # or "so101" (Feetech STS3215 bus)
     front_camera = "sim"    # or "uvc"
-    wrist_camera = "sim"    # or "uvc"
+    wrist_camera = "sim"    # or "uvc" or "realsense"
     tactile_left = "sim"    # or "uvc"
     tactile_right = "sim"   # or "uvc"
 
@@ -19,6 +19,22 @@ station without hardware. Example::
     [sim.front_camera]
     width = 320
     height = 240
+
+Each real backend reads its settings from ``[hardware.<device>]`` (``controller.hardware``'s config
+dataclasses, one beside each driver)::
+
+    [hardware.follower]          # PiperFollowerConfig
+    can_name = "can0"
+    [hardware.leader]            # SO101LeaderConfig
+    device_id = "lab-leader-1"
+    [hardware.leader.bus]        # FeetechBusConfig
+    port = "/dev/serial/by-id/usb-1a86_USB_Single_Serial_5A7A0185741-if00"
+    [hardware.front_camera]      # OpenCVCameraConfig
+    path = "/dev/v4l/by-id/usb-046d_HD_Pro_Webcam_C920-video-index0"
+    [hardware.tactile_left]      # OpenCVCameraConfig (320x240)
+    path = "/dev/v4l/by-id/usb-MC-Tac_left-video-index0"
+    [hardware.wrist_realsense]   # RealSenseCameraConfig, for wrist_camera = "realsense"
+    serial = "123456789012"
 """
 
 from __future__ import annotations
@@ -29,6 +45,10 @@ from pathlib import Path
 
 from controller.config_loader import load_toml, require
 from controller.hardware.interfaces import GripperLimits, JointLimits
+from controller.hardware.opencv_camera.config import OpenCVCameraConfig
+from controller.hardware.piper.config import PiperFollowerConfig
+from controller.hardware.realsense.config import RealSenseCameraConfig
+from controller.hardware.so101_leader.config import SO101LeaderConfig
 from controller.sim.cameras import CameraConfig
 from controller.sim.cup import CUPS
 from controller.sim.tactile_render import RendererConfig
@@ -41,13 +61,14 @@ class Backend(StrEnum):
     PIPER = "piper"
     SO101 = "so101"
     UVC = "uvc"
+    REALSENSE = "realsense"
 
 
 _ALLOWED: dict[str, tuple[Backend, ...]] = {
     "follower": (Backend.SIM, Backend.PIPER),
     "leader": (Backend.SIM, Backend.SO101),
     "front_camera": (Backend.SIM, Backend.UVC),
-    "wrist_camera": (Backend.SIM, Backend.UVC),
+    "wrist_camera": (Backend.SIM, Backend.UVC, Backend.REALSENSE),
     "tactile_left": (Backend.SIM, Backend.UVC),
     "tactile_right": (Backend.SIM, Backend.UVC),
 }
@@ -127,6 +148,24 @@ class SimConfig:
         )
 
 
+def _tactile_camera() -> OpenCVCameraConfig:
+    # MC-Tac / DIGIT-class sensors stream QVGA (hardware.md §3.2); the tactile pipeline wants 30 fps.
+    return OpenCVCameraConfig(width=320, height=240, fps=30.0)
+
+
+@dataclass(frozen=True, slots=True)
+class HardwareConfig:
+    """Settings of the real drivers; only those of devices whose backend is real are used."""
+
+    follower: PiperFollowerConfig = field(default_factory=PiperFollowerConfig)
+    leader: SO101LeaderConfig = field(default_factory=SO101LeaderConfig)
+    front_camera: OpenCVCameraConfig = field(default_factory=OpenCVCameraConfig)
+    wrist_camera: OpenCVCameraConfig = field(default_factory=OpenCVCameraConfig)
+    wrist_realsense: RealSenseCameraConfig = field(default_factory=RealSenseCameraConfig)
+    tactile_left: OpenCVCameraConfig = field(default_factory=_tactile_camera)
+    tactile_right: OpenCVCameraConfig = field(default_factory=_tactile_camera)
+
+
 @dataclass(frozen=True, slots=True)
 class StationConfig:
     devices: DeviceBackends = field(default_factory=DeviceBackends)
@@ -134,6 +173,16 @@ class StationConfig:
     gripper_limits: GripperLimits = field(default_factory=GripperLimits)
     teleop: TeleopConfig = field(default_factory=TeleopConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    hardware: HardwareConfig = field(default_factory=HardwareConfig)
+
+    def validate(self) -> None:
+        for name in ("front_camera", "wrist_camera", "tactile_left", "tactile_right"):
+            if getattr(self.devices, name) is Backend.UVC:
+                require(bool(getattr(self.hardware, name).path), f"hardware.{name}.path",
+                        f"the {name} uses backend 'uvc': name its /dev/v4l/by-id/... path")
+        if self.devices.wrist_camera is Backend.REALSENSE:
+            require(bool(self.hardware.wrist_realsense.serial), "hardware.wrist_realsense.serial",
+                    "the wrist camera uses backend 'realsense': give its serial number")
 
 
 def load_station_config(path: str | Path) -> StationConfig:

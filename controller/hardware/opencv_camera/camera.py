@@ -94,6 +94,8 @@ class OpenCVCamera:
         if self.connected:
             return
         cfg = self.config
+        if not cfg.path:
+            raise DeviceError(self.name, "no camera path configured ([hardware.<camera>] path)")
         if self._factory is open_v4l2 and not os.path.exists(cfg.path):
             raise DeviceError(self.name, f"camera path {cfg.path} does not exist (see `ls /dev/v4l/by-id/`)")
         cap = self._factory(cfg)

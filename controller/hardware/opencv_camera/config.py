@@ -29,7 +29,7 @@ class OpenCVCameraConfig:
     connect_timeout_s: float = 3.0
 
     def validate(self) -> None:
-        require(bool(self.path), "path", "must name the camera (a /dev/v4l/by-id/... path)")
+        # ``path`` is checked where the camera is selected (an unused camera needs none).
         require(16 <= self.width <= 7680 and 16 <= self.height <= 4320, "width", "16..7680 x 16..4320")
         require(1.0 <= self.fps <= 240.0, "fps", "must be 1..240")
         require(len(self.fourcc) == 4, "fourcc", "must be four characters (MJPG, YUYV)")

@@ -37,6 +37,8 @@ class RealSenseCamera:
         return self._thread is not None and self._thread.is_alive()
 
     def connect(self) -> None:
+        if not self.config.serial:
+            raise DeviceError(self.name, "no RealSense serial configured (rs-enumerate-devices lists it)")
         try:
             import pyrealsense2 as rs
         except ImportError as exc:

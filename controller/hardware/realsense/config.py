@@ -19,7 +19,6 @@ class RealSenseCameraConfig:
     wait_timeout_ms: int = 1000
 
     def validate(self) -> None:
-        require(bool(self.serial), "serial", "must name the RealSense serial number (rs-enumerate-devices)")
         require(self.fps in (6, 15, 30, 60, 90), "fps", "must be a RealSense colour rate (6/15/30/60/90)")
         require(0.05 <= self.stale_after_s <= 10.0, "stale_after_s", "must be 0.05..10 s")
         require(50 <= self.wait_timeout_ms <= 10000, "wait_timeout_ms", "must be 50..10000 ms")
