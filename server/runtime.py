@@ -13,230 +13,58 @@ reads what it publishes. Threads (none of them does web I/O):
 
 State changes (mode, arm, e-stop, recording, scene) are serialized by one lock and refused with
 ``RuntimeConflict`` (HTTP 409) when they do not fit the current state, with the reason.
+
+Split by job: ``server.runtime_config`` (configuration and errors), ``server.rig`` (one scene's
+devices, tactile pipeline, controller and loop), ``server.recording`` (recording and the episode
+index, a mixin of ``StationRuntime``); this module keeps the lifecycle, observation, session, scene
+and the teleop thread.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
-import math
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from controller.config_loader import require, to_mapping, validate_tree
-from controller.hardware.interfaces import DeviceError, FollowerState
-from controller.loop import ControlLoop, LoopConfig, StepRecord
-from controller.reflex import ReflexConfig, ReflexController, ReflexThresholds
+from controller.config_loader import validate_tree
+from controller.hardware.interfaces import DeviceError
+from controller.loop import StepRecord
 from controller.ring import Subscription
 from controller.sim.cup import CUPS
 from controller.sim.episode import operator_view
-from controller.sim.operators import OperatorConfig, ScriptedOperator
+from controller.sim.operators import ScriptedOperator
 from controller.sim.outcome import judge_outcome
-from controller.sim.scenario import sample_scenario
-from controller.sim.station import RealtimeDriver, SimStation, StationHardware
+from controller.sim.station import StationHardware
 from controller.sim.world import CupMode
-from controller.station_config import StationConfig
-from controller.tactile import (
-    DualTactilePipeline,
-    SensorWorker,
-    TactileConfig,
-    TactileProcessor,
-    calibrate,
-)
-from controller.teleop import Teleoperation, gripper_pct_for, leader_for
-from controller.types import ControlMode, Frame, GripperCommand, GripperState, OperatorIntent, TactileMetrics
+from controller.teleop import gripper_pct_for, leader_for
+from controller.types import ControlMode, Frame
+from server.recording import RecordingMixin
+from server.rig import _Rig
+from server.runtime_config import OnStop, RecordingInfo, RuntimeConfig, RuntimeConflict
 
 log = logging.getLogger("reflex_station.runtime")
 
 STREAM_NAMES = ("front", "wrist", "tactile_left", "tactile_right", "tactile_diff")
 """Image streams the runtime offers (``tactile_diff``: both sensors' |d| against their baselines)."""
 
-
-class RuntimeConflict(RuntimeError):
-    """The request does not fit the station's current state (HTTP 409); the message says why."""
-
-
-class OnStop(StrEnum):
-    SAVE = "save"
-    DISCARD = "discard"
-
-
-@dataclass(frozen=True, slots=True)
-class RuntimeConfig:
-    """How the server runs the station.
-
-    ``data_dir`` holds the dataset (``datasets/<dataset_name>``), the index (``index.sqlite``) and the
-    user file; ``on_stop`` decides what happens to an episode still recording when the server stops;
-    ``teleop_hz`` is the operator/teleop/recording rate (the dataset fps); ``sim_rate`` scales
-    simulated against wall time (1.0 = real time).
-    """
-
-    data_dir: Path = Path("station-data")
-    station: StationConfig = field(default_factory=StationConfig)
-    reflex: ReflexConfig = field(default_factory=ReflexConfig)
-    tactile: TactileConfig = field(default_factory=TactileConfig)
-    operator: OperatorConfig = field(default_factory=OperatorConfig)
-    dataset_name: str = "station"
-    on_stop: OnStop = OnStop.SAVE
-    teleop_hz: int = 30
-    sim_rate: float = 1.0
-    settle_after_s: float = 0.6
-    """Scripted runs: wait this long after the operator finishes before auto-saving (cup lands)."""
-    index_url: str | None = None
-    """Episode index URL (default ``sqlite:///<data_dir>/index.sqlite``)."""
-
-    def validate(self) -> None:
-        require(1 <= self.teleop_hz <= 120, "teleop_hz", "must be 1..120 Hz")
-        require(0.1 <= self.sim_rate <= 4.0, "sim_rate", "must be 0.1..4")
-        require(
-            bool(self.dataset_name.strip()) and "/" not in self.dataset_name,
-            "dataset_name",
-            "must be a non-empty name without '/'",
-        )
-        require(self.settle_after_s >= 0, "settle_after_s", "must be >= 0")
+__all__ = [
+    "STREAM_NAMES",
+    "OnStop",
+    "RecordingInfo",
+    "RuntimeConfig",
+    "RuntimeConflict",
+    "StationRuntime",
+]
 
 
-@dataclass(frozen=True, slots=True)
-class RecordingInfo:
-    episode_index: int
-    task: str
-    mode: str
-    started_wall_s: float
-    frames: int
-    refused: int
-    skipped: int
-    """Frames not offered because a camera had no frame yet."""
-
-
-class _Rig:
-    """One simulated scene with its calibrated tactile pipeline, controller and control loop."""
-
-    def __init__(
-        self,
-        cfg: RuntimeConfig,
-        seed: int,
-        object_name: str,
-        disturbance: bool,
-        mode: ControlMode,
-        on_tick: Callable[[], None],
-        hardware: StationHardware,
-    ) -> None:
-        """``hardware``: the simulated sensors, shared by every scene of the session (building them
-        costs about a second; a scene reset should not)."""
-        self.seed, self.object_name, self.disturbance = seed, object_name, disturbance
-        self.scenario = sample_scenario(seed, object_name, disturbance)
-        self.station = SimStation(cfg.station, self.scenario, seed=seed, hardware=hardware)
-        st = self.station
-        for mount in ("front", "wrist"):  # now, not on the first video frame (maybe mid-grasp)
-            st.hardware.scene(mount, self.scenario.cup)
-        st.connect_all()
-        st.follower.enable()
-        st.follower.command_gripper(cfg.station.gripper_limits.opening_max_mm, cfg.reflex.effort_nm)
-        left_cal, right_cal = self._calibrate(cfg.tactile)
-        self.thresholds = ReflexThresholds.from_noise(cfg.reflex, left_cal.noise, right_cal.noise)
-        self.processors = (TactileProcessor(left_cal, cfg.tactile), TactileProcessor(right_cal, cfg.tactile))
-        # A separate processor instance per worker: TactileProcessor keeps per-stream flow state.
-        self.pipeline = DualTactilePipeline(
-            SensorWorker(st.tactile_left, TactileProcessor(left_cal, cfg.tactile), "left",
-                         catch_up_processor=TactileProcessor(left_cal, cfg.tactile)),
-            SensorWorker(st.tactile_right, TactileProcessor(right_cal, cfg.tactile), "right",
-                         catch_up_processor=TactileProcessor(right_cal, cfg.tactile)),
-        )
-        initial = st.follower.read_state()
-        self.teleop = Teleoperation(cfg.station.teleop, cfg.station.joint_limits, mode, initial)
-        self.controller = ReflexController(
-            cfg.reflex, self.thresholds, initial_opening_mm=initial.gripper_opening_mm
-        )
-        self.driver = RealtimeDriver(st, rate=cfg.sim_rate)
-        rate = cfg.sim_rate
-        self.actuation_refused = 0
-        self._rearm = False
-        self._on_tick = on_tick
-        self.loop = ControlLoop(
-            LoopConfig(period_s=cfg.reflex.period_s, realtime=False, spin_s=0.0, log_path=None),
-            self.controller,
-            # Half the staleness horizon: a frame period (33 ms) plus a worker delay of up to ~7 ms
-            # passes; beyond that the loop processes the waiting frame itself (acquisition module).
-            tactile=self.pipeline.fresh_provider(st.clock, 0.5 * cfg.reflex.stale_after_s),
-            intent=self._intent,
-            gripper=self._gripper,
-            actuate=self._actuate,
-            clock=st.clock,
-            sleep=lambda s: time.sleep(s / rate),
-        )  # the loop sleeps station seconds; the driver scales
-        # The virtual leader starts where the follower is, so arming never makes the arm jump.
-        st.leader.set_pose(
-            leader_for(cfg.station.teleop, initial.joints_rad),
-            gripper_pct_for(cfg.station.teleop, initial.gripper_opening_mm),
-        )
-
-    def _calibrate(self, tactile: TactileConfig):
-        # Before the wall-clock driver starts: step the world faster than real time with the fingers
-        # open, collecting distinct frames exactly as the headless runner does.
-        st, needed = self.station, tactile.calibration_frames
-        frames: dict[str, list[Frame]] = {"left": [], "right": []}
-        sensors = {"left": st.tactile_left, "right": st.tactile_right}
-        t = st.now_s
-        while min(len(v) for v in frames.values()) < needed:
-            t += 1.0 / 60.0
-            if t > 10.0:
-                raise DeviceError("tactile", "calibration: not enough tactile frames within 10 s")
-            st.advance_to(t)
-            for side, sensor in sensors.items():
-                last = frames[side][-1].seq if frames[side] else -1
-                frames[side].extend(sensor.frames_after(last))
-        return (
-            calibrate(frames["left"][:needed], tactile, "left"),
-            calibrate(frames["right"][:needed], tactile, "right"),
-        )
-
-    # --- control-loop providers (loop thread: no I/O, no waiting) --------------------------------------
-
-    def _intent(self) -> OperatorIntent:
-        intent = self.teleop.intent()
-        if self._rearm:
-            self._rearm = False
-            intent = dataclasses.replace(intent, rearm=True)
-        return intent
-
-    def _gripper(self) -> GripperState:
-        s = self.station.follower.read_state()
-        return GripperState(s.gripper_opening_mm, s.gripper_effort_nm, s.t_s)
-
-    def _actuate(self, cmd: GripperCommand) -> None:
-        self._on_tick()
-        try:
-            self.station.follower.command_gripper(cmd.position_mm, cmd.effort_nm)
-        except DeviceError:
-            # Disarmed or e-stopped: the follower refuses; the loop must keep running (and show it).
-            self.actuation_refused += 1
-
-    def request_rearm(self) -> None:
-        self._rearm = True
-
-    def start(self) -> None:
-        self.driver.start()
-        self.pipeline.start()
-        self.loop.start()
-
-    def stop(self) -> None:
-        try:
-            self.loop.stop()
-        finally:
-            self.pipeline.stop()
-            self.driver.stop()
-
-
-class StationRuntime:
+class StationRuntime(RecordingMixin):
     """The station as the server sees it; every public method is thread-safe."""
 
     def __init__(
@@ -721,156 +549,6 @@ class StationRuntime:
             self._discard_locked()
         self._scripted_record = False
 
-    # --- recording ----------------------------------------------------------------------------------
-
-    def start_recording(self, task: str, operator: str = "", extra: dict[str, Any] | None = None) -> int:
-        with self._lock:
-            self._rig_or_conflict()
-            if self._recording is not None:
-                raise RuntimeConflict(f"episode {self._recording['episode_index']} is already recording")
-            return self._start_recording_locked(task, operator, extra or {})
-
-    def _start_recording_locked(self, task: str, operator: str, extra: dict[str, Any]) -> int:
-        from storage.metadata import CollectionMode, EpisodeMetadata
-
-        rig = self._rig
-        assert rig is not None
-        if not task.strip():
-            raise ValueError("task must not be empty")
-        condition = "disturbance" if rig.disturbance else "nominal"
-        meta = EpisodeMetadata(
-            collection_mode=CollectionMode(self._mode.value),
-            operator=operator,
-            object_name=rig.object_name,
-            condition=condition,
-            seed=rig.seed,
-            station_config=to_mapping(self.config.station),
-            extra=dict(extra),
-        )
-        index = self._writer.start_episode(task, meta)
-        self._recording = {
-            "episode_index": index,
-            "task": task,
-            "mode": self._mode.value,
-            "started_wall_s": self._wall(),
-            "frames": 0,
-            "skipped": 0,
-            "fn_min": [],
-            "operator": operator,
-            "object": rig.object_name,
-            "condition": condition,
-            "seed": rig.seed,
-        }
-        self._pending_frame = None
-        return index
-
-    def stop_recording(self) -> dict[str, Any]:
-        """Stop and save the open episode; returns its summary."""
-        with self._lock:
-            if self._recording is None:
-                raise RuntimeConflict("nothing is being recorded")
-            if self._scripted is not None and self._scripted_record:
-                self._scripted = None
-                self._last_scripted = {"finished": False, "reason": "stopped by the operator"}
-                self._scripted_record = False
-            if self._recording["frames"] == 0:
-                self._discard_locked()
-                raise RuntimeConflict("the episode had no frames yet and was discarded")
-            return self._save_locked()
-
-    def discard_recording(self) -> None:
-        with self._lock:
-            if self._recording is None:
-                raise RuntimeConflict("nothing is being recorded")
-            if self._scripted is not None and self._scripted_record:
-                self._stop_scripted("recording discarded")
-                return
-            self._discard_locked()
-
-    def _discard_locked(self) -> None:
-        self._recording = None
-        self._pending_frame = None
-        self._writer.discard_episode()
-
-    def _save_locked(self) -> dict[str, Any]:
-        rec = self._recording
-        assert rec is not None
-        if self._pending_frame is not None:
-            self._offer(self._pending_frame)
-            self._pending_frame = None
-        self._recording = None
-        rig = self._rig
-        suggested: dict[str, Any] = {}
-        if rig is not None:
-            outcome = judge_outcome(rig.station.world)
-            suggested = {
-                "suggested_outcome": outcome.label.value,
-                "suggested_deformation": outcome.deformed,
-                "outcome_reasons": list(outcome.reasons),
-            }
-        report = self._writer.save_episode()
-        summary = {
-            "episode_index": rec["episode_index"],
-            "task": rec["task"],
-            "mode": rec["mode"],
-            "frames": report.length,
-            "duration_s": report.duration_s,
-            "dropped_frames": report.refused_frames,
-            "camera_frames_skipped": report.dropped_camera_frames,
-            "skipped_frames": rec["skipped"],
-            **suggested,
-        }
-        try:
-            self._index_episode(rec, summary)
-        except Exception as exc:  # the episode is durable on disk; `reindex` can repair the index
-            self._errors.append(f"indexing episode {rec['episode_index']} failed: {exc}")
-            log.error("indexing episode %s failed: %s", rec["episode_index"], exc)
-        self._episodes_saved += 1
-        self._last_episode = summary
-        return summary
-
-    def _index_episode(self, rec: dict[str, Any], summary: dict[str, Any]) -> None:
-        from storage.episode_recorder import index_saved_episode
-
-        meta = {key: rec[key] for key in ("mode", "operator", "object", "condition", "seed")}
-        if "suggested_outcome" in summary:
-            meta["suggested_outcome"] = summary["suggested_outcome"]
-            meta["suggested_deformation"] = summary["suggested_deformation"]
-        index_saved_episode(self._index, self.dataset_root, rec["episode_index"], summary["frames"],
-                            rec["task"], meta, rec["fn_min"], summary["dropped_frames"])
-
-    def episodes(self) -> list[dict[str, Any]]:
-        from sqlalchemy import select
-
-        from storage.index.models import Dataset, Episode
-
-        with self._index.session() as session:
-            rows = session.execute(
-                select(Episode, Dataset.name)
-                .join(Dataset)
-                .order_by(Episode.created_at.desc(), Episode.id.desc())
-            ).all()
-            return [_episode_dict(ep, name) for ep, name in rows]
-
-    def episode(self, episode_id: int) -> dict[str, Any] | None:
-        from sqlalchemy import select
-
-        from storage.index.models import Dataset, Episode
-
-        with self._index.session() as session:
-            row = session.execute(
-                select(Episode, Dataset.name).join(Dataset).where(Episode.id == episode_id)
-            ).first()
-            if row is None:
-                return None
-            ep, name = row
-            out = _episode_dict(ep, name)
-            out["extra"] = dict(ep.extra or {})
-            out["labels"] = [
-                {"annotator_id": lb.annotator_id, "label": lb.label, "deformation": lb.deformation}
-                for lb in ep.labels
-            ]
-            return out
 
     # --- the 30 Hz operator / teleop / recording thread ---------------------------------------------
 
@@ -936,70 +614,3 @@ class StationRuntime:
             except Exception as exc:
                 self._errors.append(f"saving the scripted episode failed: {exc}")
         self._scripted_record = False
-
-    def _record_frame(
-        self, rig: _Rig, state: FollowerState, leader, record: StepRecord | None, leader_gripper_mm: float
-    ) -> None:
-        from storage.features import station_frame
-
-        rec = self._recording
-        assert rec is not None
-        st = rig.station
-        cams = {
-            "front": st.front_camera.latest_frame(),
-            "wrist": st.wrist_camera.latest_frame(),
-            "tactile_left": st.tactile_left.latest_frame(),
-            "tactile_right": st.tactile_right.latest_frame(),
-        }
-        if record is None or any(f is None for f in cams.values()):
-            rec["skipped"] += 1
-            return
-        metrics: TactileMetrics = record.metrics
-        if not metrics.valid:
-            rec["skipped"] += 1
-            return
-        leader_cmd = [math.degrees(v) for v in leader.joints_rad] + [leader_gripper_mm]
-        vector = state.as_vector()
-        frame = station_frame(
-            state=vector,
-            action=vector,
-            leader_command=leader_cmd,
-            metrics=metrics,
-            reflex_state=record.state,
-            cameras=cams,
-            t_s=st.now_s,
-        )
-        if self._pending_frame is not None:
-            # The action is realized: the follower state one frame later (as the headless runner).
-            self._pending_frame["action"] = np.asarray(vector, dtype=np.float32)
-            self._offer(self._pending_frame)
-        self._pending_frame = frame
-
-    def _offer(self, frame: dict[str, Any]) -> None:
-        rec = self._recording
-        result = self._writer.add_frame(frame)
-        if rec is not None and result.accepted:
-            rec["frames"] += 1
-            rec["fn_min"].append(float(frame["tactile.fn_min"][0]))
-
-
-def _episode_dict(ep: Any, dataset_name: str) -> dict[str, Any]:
-    return {
-        "id": ep.id,
-        "dataset": dataset_name,
-        "episode_index": ep.episode_index,
-        "mode": ep.mode,
-        "operator": ep.operator,
-        "object": ep.object,
-        "condition": ep.condition,
-        "seed": ep.seed,
-        "task": ep.task,
-        "length_frames": ep.length_frames,
-        "duration_s": ep.duration_s,
-        "suggested_outcome": ep.suggested_outcome,
-        "status": ep.status,
-        "dropped_frames": ep.dropped_frames,
-        "cq_frames": ep.cq_frames,
-        "teacher_near_frames": ep.teacher_near_frames,
-        "created_at": ep.created_at.isoformat() if ep.created_at else None,
-    }

@@ -1,0 +1,244 @@
+"""Recording and the episode index of the live station (moved from ``server/runtime.py``).
+
+``RecordingMixin`` is part of ``StationRuntime`` (``server.runtime``): its methods use the runtime's
+lock, rig, writer, index and recording state, and are called with the lock held where their name
+ends in ``_locked``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+import numpy as np
+
+from controller.config_loader import to_mapping
+from controller.hardware.interfaces import FollowerState
+from controller.loop import StepRecord
+from controller.sim.outcome import judge_outcome
+from controller.types import TactileMetrics
+from server.rig import _Rig
+from server.runtime_config import RuntimeConflict
+
+log = logging.getLogger("reflex_station.runtime")
+
+
+class RecordingMixin:
+    # --- recording ----------------------------------------------------------------------------------
+
+    def start_recording(self, task: str, operator: str = "", extra: dict[str, Any] | None = None) -> int:
+        with self._lock:
+            self._rig_or_conflict()
+            if self._recording is not None:
+                raise RuntimeConflict(f"episode {self._recording['episode_index']} is already recording")
+            return self._start_recording_locked(task, operator, extra or {})
+
+    def _start_recording_locked(self, task: str, operator: str, extra: dict[str, Any]) -> int:
+        from storage.metadata import CollectionMode, EpisodeMetadata
+
+        rig = self._rig
+        assert rig is not None
+        if not task.strip():
+            raise ValueError("task must not be empty")
+        condition = "disturbance" if rig.disturbance else "nominal"
+        meta = EpisodeMetadata(
+            collection_mode=CollectionMode(self._mode.value),
+            operator=operator,
+            object_name=rig.object_name,
+            condition=condition,
+            seed=rig.seed,
+            station_config=to_mapping(self.config.station),
+            extra=dict(extra),
+        )
+        index = self._writer.start_episode(task, meta)
+        self._recording = {
+            "episode_index": index,
+            "task": task,
+            "mode": self._mode.value,
+            "started_wall_s": self._wall(),
+            "frames": 0,
+            "skipped": 0,
+            "fn_min": [],
+            "operator": operator,
+            "object": rig.object_name,
+            "condition": condition,
+            "seed": rig.seed,
+        }
+        self._pending_frame = None
+        return index
+
+    def stop_recording(self) -> dict[str, Any]:
+        """Stop and save the open episode; returns its summary."""
+        with self._lock:
+            if self._recording is None:
+                raise RuntimeConflict("nothing is being recorded")
+            if self._scripted is not None and self._scripted_record:
+                self._scripted = None
+                self._last_scripted = {"finished": False, "reason": "stopped by the operator"}
+                self._scripted_record = False
+            if self._recording["frames"] == 0:
+                self._discard_locked()
+                raise RuntimeConflict("the episode had no frames yet and was discarded")
+            return self._save_locked()
+
+    def discard_recording(self) -> None:
+        with self._lock:
+            if self._recording is None:
+                raise RuntimeConflict("nothing is being recorded")
+            if self._scripted is not None and self._scripted_record:
+                self._stop_scripted("recording discarded")
+                return
+            self._discard_locked()
+
+    def _discard_locked(self) -> None:
+        self._recording = None
+        self._pending_frame = None
+        self._writer.discard_episode()
+
+    def _save_locked(self) -> dict[str, Any]:
+        rec = self._recording
+        assert rec is not None
+        if self._pending_frame is not None:
+            self._offer(self._pending_frame)
+            self._pending_frame = None
+        self._recording = None
+        rig = self._rig
+        suggested: dict[str, Any] = {}
+        if rig is not None:
+            outcome = judge_outcome(rig.station.world)
+            suggested = {
+                "suggested_outcome": outcome.label.value,
+                "suggested_deformation": outcome.deformed,
+                "outcome_reasons": list(outcome.reasons),
+            }
+        report = self._writer.save_episode()
+        summary = {
+            "episode_index": rec["episode_index"],
+            "task": rec["task"],
+            "mode": rec["mode"],
+            "frames": report.length,
+            "duration_s": report.duration_s,
+            "dropped_frames": report.refused_frames,
+            "camera_frames_skipped": report.dropped_camera_frames,
+            "skipped_frames": rec["skipped"],
+            **suggested,
+        }
+        try:
+            self._index_episode(rec, summary)
+        except Exception as exc:  # the episode is durable on disk; `reindex` can repair the index
+            self._errors.append(f"indexing episode {rec['episode_index']} failed: {exc}")
+            log.error("indexing episode %s failed: %s", rec["episode_index"], exc)
+        self._episodes_saved += 1
+        self._last_episode = summary
+        return summary
+
+    def _index_episode(self, rec: dict[str, Any], summary: dict[str, Any]) -> None:
+        from storage.episode_recorder import index_saved_episode
+
+        meta = {key: rec[key] for key in ("mode", "operator", "object", "condition", "seed")}
+        if "suggested_outcome" in summary:
+            meta["suggested_outcome"] = summary["suggested_outcome"]
+            meta["suggested_deformation"] = summary["suggested_deformation"]
+        index_saved_episode(self._index, self.dataset_root, rec["episode_index"], summary["frames"],
+                            rec["task"], meta, rec["fn_min"], summary["dropped_frames"])
+
+    def episodes(self) -> list[dict[str, Any]]:
+        from sqlalchemy import select
+
+        from storage.index.models import Dataset, Episode
+
+        with self._index.session() as session:
+            rows = session.execute(
+                select(Episode, Dataset.name)
+                .join(Dataset)
+                .order_by(Episode.created_at.desc(), Episode.id.desc())
+            ).all()
+            return [_episode_dict(ep, name) for ep, name in rows]
+
+    def episode(self, episode_id: int) -> dict[str, Any] | None:
+        from sqlalchemy import select
+
+        from storage.index.models import Dataset, Episode
+
+        with self._index.session() as session:
+            row = session.execute(
+                select(Episode, Dataset.name).join(Dataset).where(Episode.id == episode_id)
+            ).first()
+            if row is None:
+                return None
+            ep, name = row
+            out = _episode_dict(ep, name)
+            out["extra"] = dict(ep.extra or {})
+            out["labels"] = [
+                {"annotator_id": lb.annotator_id, "label": lb.label, "deformation": lb.deformation}
+                for lb in ep.labels
+            ]
+            return out
+
+    def _record_frame(
+        self, rig: _Rig, state: FollowerState, leader, record: StepRecord | None, leader_gripper_mm: float
+    ) -> None:
+        from storage.features import station_frame
+
+        rec = self._recording
+        assert rec is not None
+        st = rig.station
+        cams = {
+            "front": st.front_camera.latest_frame(),
+            "wrist": st.wrist_camera.latest_frame(),
+            "tactile_left": st.tactile_left.latest_frame(),
+            "tactile_right": st.tactile_right.latest_frame(),
+        }
+        if record is None or any(f is None for f in cams.values()):
+            rec["skipped"] += 1
+            return
+        metrics: TactileMetrics = record.metrics
+        if not metrics.valid:
+            rec["skipped"] += 1
+            return
+        leader_cmd = [math.degrees(v) for v in leader.joints_rad] + [leader_gripper_mm]
+        vector = state.as_vector()
+        frame = station_frame(
+            state=vector,
+            action=vector,
+            leader_command=leader_cmd,
+            metrics=metrics,
+            reflex_state=record.state,
+            cameras=cams,
+            t_s=st.now_s,
+        )
+        if self._pending_frame is not None:
+            # The action is realized: the follower state one frame later (as the headless runner).
+            self._pending_frame["action"] = np.asarray(vector, dtype=np.float32)
+            self._offer(self._pending_frame)
+        self._pending_frame = frame
+
+    def _offer(self, frame: dict[str, Any]) -> None:
+        rec = self._recording
+        result = self._writer.add_frame(frame)
+        if rec is not None and result.accepted:
+            rec["frames"] += 1
+            rec["fn_min"].append(float(frame["tactile.fn_min"][0]))
+
+
+def _episode_dict(ep: Any, dataset_name: str) -> dict[str, Any]:
+    return {
+        "id": ep.id,
+        "dataset": dataset_name,
+        "episode_index": ep.episode_index,
+        "mode": ep.mode,
+        "operator": ep.operator,
+        "object": ep.object,
+        "condition": ep.condition,
+        "seed": ep.seed,
+        "task": ep.task,
+        "length_frames": ep.length_frames,
+        "duration_s": ep.duration_s,
+        "suggested_outcome": ep.suggested_outcome,
+        "status": ep.status,
+        "dropped_frames": ep.dropped_frames,
+        "cq_frames": ep.cq_frames,
+        "teacher_near_frames": ep.teacher_near_frames,
+        "created_at": ep.created_at.isoformat() if ep.created_at else None,
+    }
