@@ -176,6 +176,8 @@ class StationConfig:
     hardware: HardwareConfig = field(default_factory=HardwareConfig)
 
     def validate(self) -> None:
+        require(self.devices.tactile_left is self.devices.tactile_right, "devices.tactile_right",
+                "both tactile sensors must use the same backend (one calibration procedure)")
         for name in ("front_camera", "wrist_camera", "tactile_left", "tactile_right"):
             if getattr(self.devices, name) is Backend.UVC:
                 require(bool(getattr(self.hardware, name).path), f"hardware.{name}.path",

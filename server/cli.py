@@ -20,6 +20,7 @@ PROG = "reflex-station"
 
 SUBCOMMAND_MODULES: tuple[str, ...] = (
     "controller.collect",
+    "controller.hardware.cli",
     "server.serve",
     "storage.fsck",
     "storage.index.reindex",

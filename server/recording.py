@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from controller.config_loader import to_mapping
-from controller.hardware.interfaces import FollowerState
+from controller.hardware.interfaces import DeviceError, FollowerState
 from controller.loop import StepRecord
 from controller.sim.outcome import judge_outcome
 from controller.types import TactileMetrics
@@ -105,7 +105,7 @@ class RecordingMixin:
         self._recording = None
         rig = self._rig
         suggested: dict[str, Any] = {}
-        if rig is not None:
+        if rig is not None and rig.station.world is not None:
             outcome = judge_outcome(rig.station.world)
             suggested = {
                 "suggested_outcome": outcome.label.value,
@@ -184,12 +184,17 @@ class RecordingMixin:
         rec = self._recording
         assert rec is not None
         st = rig.station
-        cams = {
-            "front": st.front_camera.latest_frame(),
-            "wrist": st.wrist_camera.latest_frame(),
-            "tactile_left": st.tactile_left.latest_frame(),
-            "tactile_right": st.tactile_right.latest_frame(),
-        }
+        try:
+            cams = {
+                "front": st.front_camera.latest_frame(),
+                "wrist": st.wrist_camera.latest_frame(),
+                "tactile_left": st.tactile_left.latest_frame(),
+                "tactile_right": st.tactile_right.latest_frame(),
+            }
+        except DeviceError as exc:  # a stalled or unplugged camera: no frame, and a latched fault
+            st.faults.report(exc.device, exc.reason)
+            rec["skipped"] += 1
+            return
         if record is None or any(f is None for f in cams.values()):
             rec["skipped"] += 1
             return

@@ -1,31 +1,37 @@
-"""One station scene: devices, calibrated tactile pipeline, controller and control loop (moved from
-``server/runtime.py``)."""
+"""One station scene: devices, calibrated tactile pipeline, controller and control loop, built
+through ``controller.assembly`` (the same wiring as the headless episode runner)."""
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 
-from controller.hardware.interfaces import DeviceError
-from controller.loop import ControlLoop, LoopConfig
-from controller.reflex import ReflexController, ReflexThresholds
-from controller.sim.scenario import sample_scenario
-from controller.sim.station import RealtimeDriver, SimStation, StationHardware
-from controller.tactile import (
-    DualTactilePipeline,
-    SensorWorker,
-    TactileConfig,
-    TactileProcessor,
-    calibrate,
+from controller.assembly import (
+    CaptureFactories,
+    GripperGuard,
+    build_control,
+    build_devices,
+    calibrate_tactile,
+    guarded_tactile,
+    open_station,
 )
-from controller.teleop import Teleoperation, gripper_pct_for, leader_for
-from controller.types import ControlMode, Frame, GripperCommand, GripperState, OperatorIntent
-from server.runtime_config import RuntimeConfig
+from controller.hardware.interfaces import PIPER_JOINT_NAMES, DeviceError, FollowerState, LeaderState
+from controller.loop import ControlLoop, LoopConfig
+from controller.sim.scenario import sample_scenario
+from controller.sim.station import RealtimeDriver, StationHardware
+from controller.station_config import Backend, StationConfig
+from controller.tactile import DualTactilePipeline, SensorWorker, TactileProcessor
+from controller.tactile.calibration import CalibrationError
+from controller.teleop import gripper_pct_for, leader_for
+from controller.types import ControlMode, GripperCommand, OperatorIntent
+from server.runtime_config import RuntimeConfig, RuntimeConflict
 
 
 class _Rig:
-    """One simulated scene with its calibrated tactile pipeline, controller and control loop."""
+    """One station scene (simulated, real or mixed devices, ``controller.assembly``) with its
+    calibrated tactile pipeline, controller and control loop."""
 
     def __init__(
         self,
@@ -36,20 +42,26 @@ class _Rig:
         mode: ControlMode,
         on_tick: Callable[[], None],
         hardware: StationHardware,
+        capture_factories: CaptureFactories | None = None,
     ) -> None:
         """``hardware``: the simulated sensors, shared by every scene of the session (building them
-        costs about a second; a scene reset should not)."""
+        costs about a second; a scene reset should not). ``capture_factories``: camera capture
+        replacements (tests)."""
         self.seed, self.object_name, self.disturbance = seed, object_name, disturbance
         self.scenario = sample_scenario(seed, object_name, disturbance)
-        self.station = SimStation(cfg.station, self.scenario, seed=seed, hardware=hardware)
+        self.station = build_devices(cfg.station, scenario=self.scenario, seed=seed, hardware=hardware,
+                                     capture_factories=capture_factories)
         st = self.station
-        for mount in ("front", "wrist"):  # now, not on the first video frame (maybe mid-grasp)
-            st.hardware.scene(mount, self.scenario.cup)
-        st.connect_all()
-        st.follower.enable()
-        st.follower.command_gripper(cfg.station.gripper_limits.opening_max_mm, cfg.reflex.effort_nm)
-        left_cal, right_cal = self._calibrate(cfg.tactile)
-        self.thresholds = ReflexThresholds.from_noise(cfg.reflex, left_cal.noise, right_cal.noise)
+        if st.sim is not None:
+            for mount in ("front", "wrist"):  # now, not on the first video frame (maybe mid-grasp)
+                st.sim.hardware.scene(mount, self.scenario.cup)
+        open_station(st, cfg.station, cfg.reflex)
+        try:
+            calibration = calibrate_tactile(st, cfg.tactile)
+        except CalibrationError as exc:
+            st.close_all()
+            raise DeviceError("tactile", f"calibration: {exc}") from exc
+        left_cal, right_cal = calibration.left, calibration.right
         self.processors = (TactileProcessor(left_cal, cfg.tactile), TactileProcessor(right_cal, cfg.tactile))
         # A separate processor instance per worker: TactileProcessor keeps per-stream flow state.
         self.pipeline = DualTactilePipeline(
@@ -59,52 +71,37 @@ class _Rig:
                          catch_up_processor=TactileProcessor(right_cal, cfg.tactile)),
         )
         initial = st.follower.read_state()
-        self.teleop = Teleoperation(cfg.station.teleop, cfg.station.joint_limits, mode, initial)
-        self.controller = ReflexController(
-            cfg.reflex, self.thresholds, initial_opening_mm=initial.gripper_opening_mm
-        )
-        self.driver = RealtimeDriver(st, rate=cfg.sim_rate)
-        rate = cfg.sim_rate
-        self.actuation_refused = 0
+        control = build_control(cfg.station, cfg.reflex, calibration, mode, initial)
+        self.thresholds, self.teleop, self.controller = control.thresholds, control.teleop, control.controller
+        # A simulated part advances with the wall clock; real devices need no driver.
+        self.driver = RealtimeDriver(st.sim, rate=cfg.sim_rate) if st.sim is not None else None
+        rate = cfg.sim_rate if st.sim is not None else 1.0
+        self.gripper = GripperGuard(st, initial)
         self._rearm = False
         self._on_tick = on_tick
+        fresh = self.pipeline.fresh_provider(st.clock, 0.5 * cfg.reflex.stale_after_s)
         self.loop = ControlLoop(
             LoopConfig(period_s=cfg.reflex.period_s, realtime=False, spin_s=0.0, log_path=None),
             self.controller,
             # Half the staleness horizon: a frame period (33 ms) plus a worker delay of up to ~7 ms
             # passes; beyond that the loop processes the waiting frame itself (acquisition module).
-            tactile=self.pipeline.fresh_provider(st.clock, 0.5 * cfg.reflex.stale_after_s),
+            tactile=guarded_tactile(fresh, st),
             intent=self._intent,
-            gripper=self._gripper,
+            gripper=self.gripper.read,
             actuate=self._actuate,
             clock=st.clock,
             sleep=lambda s: time.sleep(s / rate),
         )  # the loop sleeps station seconds; the driver scales
-        # The virtual leader starts where the follower is, so arming never makes the arm jump.
-        st.leader.set_pose(
-            leader_for(cfg.station.teleop, initial.joints_rad),
-            gripper_pct_for(cfg.station.teleop, initial.gripper_opening_mm),
-        )
+        if st.simulated("leader"):
+            # The virtual leader starts where the follower is, so arming never makes the arm jump.
+            st.leader.set_pose(
+                leader_for(cfg.station.teleop, initial.joints_rad),
+                gripper_pct_for(cfg.station.teleop, initial.gripper_opening_mm),
+            )
 
-    def _calibrate(self, tactile: TactileConfig):
-        # Before the wall-clock driver starts: step the world faster than real time with the fingers
-        # open, collecting distinct frames exactly as the headless runner does.
-        st, needed = self.station, tactile.calibration_frames
-        frames: dict[str, list[Frame]] = {"left": [], "right": []}
-        sensors = {"left": st.tactile_left, "right": st.tactile_right}
-        t = st.now_s
-        while min(len(v) for v in frames.values()) < needed:
-            t += 1.0 / 60.0
-            if t > 10.0:
-                raise DeviceError("tactile", "calibration: not enough tactile frames within 10 s")
-            st.advance_to(t)
-            for side, sensor in sensors.items():
-                last = frames[side][-1].seq if frames[side] else -1
-                frames[side].extend(sensor.frames_after(last))
-        return (
-            calibrate(frames["left"][:needed], tactile, "left"),
-            calibrate(frames["right"][:needed], tactile, "right"),
-        )
+    @property
+    def actuation_refused(self) -> int:
+        return self.gripper.refused
 
     # --- control-loop providers (loop thread: no I/O, no waiting) --------------------------------------
 
@@ -115,23 +112,16 @@ class _Rig:
             intent = dataclasses.replace(intent, rearm=True)
         return intent
 
-    def _gripper(self) -> GripperState:
-        s = self.station.follower.read_state()
-        return GripperState(s.gripper_opening_mm, s.gripper_effort_nm, s.t_s)
-
     def _actuate(self, cmd: GripperCommand) -> None:
         self._on_tick()
-        try:
-            self.station.follower.command_gripper(cmd.position_mm, cmd.effort_nm)
-        except DeviceError:
-            # Disarmed or e-stopped: the follower refuses; the loop must keep running (and show it).
-            self.actuation_refused += 1
+        self.gripper.send(cmd)
 
     def request_rearm(self) -> None:
         self._rearm = True
 
     def start(self) -> None:
-        self.driver.start()
+        if self.driver is not None:
+            self.driver.start()
         self.pipeline.start()
         self.loop.start()
 
@@ -140,4 +130,36 @@ class _Rig:
             self.loop.stop()
         finally:
             self.pipeline.stop()
-            self.driver.stop()
+            if self.driver is not None:
+                self.driver.stop()
+
+
+ARM_TOLERANCE_RAD = 0.2
+"""A real leader must be this close (per follower joint) to where it would drive the follower
+before arming: enabling with the leader elsewhere would make the arm jump to it at full speed."""
+
+
+def check_leader_matches(teleop, leader: LeaderState, follower: FollowerState) -> None:
+    """``RuntimeConflict`` naming the joint when the leader would move the follower on arming."""
+    target = teleop.target(leader)
+    for name, want, have in zip(PIPER_JOINT_NAMES, target.joints_rad, follower.joints_rad, strict=True):
+        if abs(want - have) > ARM_TOLERANCE_RAD:
+            raise RuntimeConflict(
+                f"move the leader to the follower's pose before arming: {name} would jump "
+                f"{math.degrees(want - have):+.0f}°"
+            )
+
+
+def recorded_image_shapes(config: StationConfig) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+    """(camera, tactile) image shapes the dataset records, from the selected backends."""
+    hw, sim = config.hardware, config.sim
+    backend = config.devices.front_camera
+    if backend is Backend.SIM:
+        image = (sim.front_camera.height, sim.front_camera.width, 3)
+    else:
+        image = (hw.front_camera.height, hw.front_camera.width, 3)
+    if config.devices.tactile_left is Backend.SIM:
+        tactile = (sim.tactile_left.renderer.height, sim.tactile_left.renderer.width, 3)
+    else:
+        tactile = (hw.tactile_left.height, hw.tactile_left.width, 3)
+    return image, tactile

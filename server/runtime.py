@@ -33,6 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from controller.assembly import DEVICE_NAMES, CaptureFactories
 from controller.config_loader import validate_tree
 from controller.hardware.interfaces import DeviceError
 from controller.loop import StepRecord
@@ -46,7 +47,7 @@ from controller.sim.world import CupMode
 from controller.teleop import gripper_pct_for, leader_for
 from controller.types import ControlMode, Frame
 from server.recording import RecordingMixin
-from server.rig import _Rig
+from server.rig import _Rig, check_leader_matches, recorded_image_shapes
 from server.runtime_config import OnStop, RecordingInfo, RuntimeConfig, RuntimeConflict
 
 log = logging.getLogger("reflex_station.runtime")
@@ -73,14 +74,12 @@ class StationRuntime(RecordingMixin):
         *,
         wall_clock: Callable[[], float] = time.time,
         writer_factory: Callable[[Path], Any] | None = None,
+        capture_factories: CaptureFactories | None = None,
     ) -> None:
+        """``capture_factories``: camera capture replacements by device name (tests, ``doctor``)."""
         self.config = config or RuntimeConfig()
         validate_tree(self.config)
-        if not self.config.station.devices.all_sim:
-            raise DeviceError(
-                "station",
-                "this build drives the simulated station only; set every [devices] backend to 'sim'",
-            )
+        self._capture_factories = capture_factories
         self._wall = wall_clock
         self._writer_factory = writer_factory
         self._lock = threading.RLock()
@@ -191,9 +190,7 @@ class StationRuntime(RecordingMixin):
         from storage.index import default_url, open_index
         from storage.writer import DatasetWriter
 
-        sim = self.config.station.sim
-        image = (sim.front_camera.height, sim.front_camera.width, 3)
-        tactile = (sim.tactile_left.renderer.height, sim.tactile_left.renderer.width, 3)
+        image, tactile = recorded_image_shapes(self.config.station)
         if self._writer_factory is not None:
             self._writer = self._writer_factory(self.dataset_root)
         else:
@@ -212,7 +209,8 @@ class StationRuntime(RecordingMixin):
         self._diff_cache = None
         if self._hardware is None:
             self._hardware = StationHardware(self.config.station)
-        return _Rig(self.config, seed, object_name, disturbance, self._mode, self._note_tick, self._hardware)
+        return _Rig(self.config, seed, object_name, disturbance, self._mode, self._note_tick, self._hardware,
+                    self._capture_factories)
 
     def _note_tick(self) -> None:
         # Called on the loop thread inside each tick: one deque append, no I/O.
@@ -288,7 +286,7 @@ class StationRuntime(RecordingMixin):
                     "object": rig.object_name,
                     "disturbance": rig.disturbance,
                     "used": self._scene_used,
-                    "cup_mode": rig.station.world.mode.value,
+                    "cup_mode": None if rig.station.world is None else rig.station.world.mode.value,
                 },
                 "episodes_saved": self._episodes_saved,
                 "last_episode": self._last_episode,
@@ -319,14 +317,15 @@ class StationRuntime(RecordingMixin):
 
     def _devices(self, rig: _Rig) -> dict[str, Any]:
         st = rig.station
-        devices: dict[str, Any] = {}
-        for dev in (st.follower, st.leader, *st.streams):
-            devices[dev.name] = {"connected": dev.connected, "backend": "sim"}
+        devices: dict[str, Any] = st.status()
         for side, worker in (("tactile_left", rig.pipeline.left), ("tactile_right", rig.pipeline.right)):
             devices[side].update(
                 processed=worker.processed_count, errors=worker.error_count, worker_running=worker.running
             )
+        if rig.driver is None:
+            return devices
         devices["sim_world"] = {
+            "fault": None,
             "connected": rig.driver.running,
             "backend": "sim",
             "dropped_s": round(rig.driver.dropped_s, 3),
@@ -341,6 +340,11 @@ class StationRuntime(RecordingMixin):
 
     def arm_pose(self) -> dict[str, Any]:
         rig = self._rig_or_conflict()
+        if rig.station.world is None:  # every device real: the follower's joints, no scene
+            state = rig.station.follower.read_state()
+            return {"joints_rad": list(state.joints_rad), "opening_mm": state.gripper_opening_mm,
+                    "tcp_m": None, "cup_bottom_m": None, "cup_axis": None, "cup_mode": None,
+                    "dent_visible": None, "cup": None, "place_target_m": None}
         snap = rig.station.world.snapshot()
         return {
             "joints_rad": list(snap.joints_rad),
@@ -421,12 +425,20 @@ class StationRuntime(RecordingMixin):
         with self._lock:
             rig = self._rig_or_conflict()
             st = rig.station
+            faults = st.faults.active()
+            if faults:
+                raise RuntimeConflict(
+                    f"device fault: {st.faults.summary()}; fix it and reconnect before arming"
+                )
             state = st.follower.read_state()
-            # Start the leader where the follower is so the arm does not jump on enable.
-            st.leader.set_pose(
-                leader_for(self.config.station.teleop, state.joints_rad),
-                gripper_pct_for(self.config.station.teleop, state.gripper_opening_mm),
-            )
+            if st.simulated("leader"):
+                # Start the leader where the follower is so the arm does not jump on enable.
+                st.leader.set_pose(
+                    leader_for(self.config.station.teleop, state.joints_rad),
+                    gripper_pct_for(self.config.station.teleop, state.gripper_opening_mm),
+                )
+            else:
+                check_leader_matches(rig.teleop, st.leader.read_state(), state)
             st.follower.enable()
             rig.request_rearm()
             self._armed = True
@@ -449,6 +461,29 @@ class StationRuntime(RecordingMixin):
             self._estopped = True
             rig.station.follower.emergency_stop()
 
+    def reconnect(self, device: str | None = None) -> dict[str, str]:
+        """Reopen ``device`` (default: every faulted one) and clear its fault; the arm stays
+        disarmed (arming re-arms the reflex). Returns the faults still active."""
+        with self._lock:
+            rig = self._rig_or_conflict()
+            st = rig.station
+            names = [device] if device is not None else list(st.faults.active())
+            unknown = [n for n in names if n not in DEVICE_NAMES]
+            if unknown:
+                raise ValueError(f"unknown device {unknown[0]!r} (known: {', '.join(DEVICE_NAMES)})")
+            if self._scripted is not None:
+                self._stop_scripted("reconnecting devices")
+            self._armed = False
+            failed: list[str] = []
+            for name in names:
+                try:
+                    st.reconnect(name)
+                except DeviceError as exc:
+                    failed.append(str(exc))
+            if failed:
+                raise RuntimeConflict("reconnect failed: " + "; ".join(failed))
+            return st.faults.active()
+
     def press_gripper(self, close: bool, steps: int) -> None:
         with self._lock:
             rig = self._rig_or_conflict()
@@ -460,6 +495,8 @@ class StationRuntime(RecordingMixin):
                 raise RuntimeConflict("the robot is not armed")
             if self._scripted is not None:
                 raise RuntimeConflict("the scripted operator is using the buttons")
+            if close and rig.station.faults.active():
+                raise RuntimeConflict(f"device fault: {rig.station.faults.summary()}; the gripper stays")
             if close:
                 rig.teleop.buttons.press_close(steps)
             else:
@@ -470,6 +507,8 @@ class StationRuntime(RecordingMixin):
             rig = self._rig_or_conflict()
             if self._scripted is not None:
                 raise RuntimeConflict("the scripted operator is driving the leader")
+            if not rig.station.simulated("leader"):
+                raise RuntimeConflict("the leader is the real SO101; it cannot be set from the console")
             if len(joints_rad) != 5:
                 raise ValueError("joints_rad needs 5 values (the SO101 arm joints)")
             rig.station.leader.set_pose(joints_rad, gripper_pct)
@@ -513,6 +552,8 @@ class StationRuntime(RecordingMixin):
                 raise RuntimeConflict("the scripted operator is already running")
             if record and self._recording is not None:
                 raise RuntimeConflict("a recording is already open; stop it, or run without record")
+            if rig.station.world is None or not rig.station.simulated("leader"):
+                raise RuntimeConflict("the scripted operator needs the simulated leader and scene")
             if self._scene_used or rig.station.world.mode is not CupMode.ON_TABLE:
                 if self._recording is not None:
                     raise RuntimeConflict("the scene was used; stop the recording and reset the scene")
@@ -575,7 +616,11 @@ class StationRuntime(RecordingMixin):
                 return
             st = rig.station
             follower = st.follower
-            state = follower.read_state()
+            try:
+                state = follower.read_state()
+            except DeviceError as exc:
+                st.faults.report(follower.name, exc.reason)
+                return
             record = rig.loop.latest()
             op = self._scripted
             if op is not None:
@@ -589,7 +634,11 @@ class StationRuntime(RecordingMixin):
                         self._scripted_done_at = st.now_s
                     elif st.now_s - self._scripted_done_at >= self.config.settle_after_s:
                         self._finish_scripted()
-            leader = st.leader.read_state()
+            try:
+                leader = st.leader.read_state()
+            except DeviceError as exc:  # serial unplug: latch the fault; the loop faults next tick
+                st.faults.report(st.leader.name, exc.reason)
+                return
             target = rig.teleop.target(leader)
             if self._armed and state.enabled and not state.estopped:
                 try:

@@ -174,7 +174,7 @@ def test_station_config_backends_and_toml(tmp_path):
     loaded = load_station_config(path)
     assert loaded.devices.follower is Backend.PIPER and loaded.sim.seed == 5
     assert loaded.sim.front_camera.width == 320
-    with pytest.raises(DeviceError, match=r"follower: backend 'piper' has no driver"):
+    with pytest.raises(DeviceError, match=r"follower: backend 'piper' is a real device"):
         SimStation(loaded)
     with pytest.raises(ConfigError, match=r"devices\.leader: backend 'uvc' cannot drive the leader"):
         from_mapping(StationConfig, {"devices": {"leader": "uvc"}})

@@ -378,8 +378,9 @@ class CachedGelRenderer:
 
 
 def unavailable_backend(device: str, backend: str) -> DeviceError:
-    """Error for a configured real backend whose driver is not part of this build."""
+    """Error for a real backend asked of the simulated station alone."""
     return DeviceError(
         device,
-        f"backend {backend!r} has no driver in this build; use backend 'sim' or install the hardware drivers",
+        f"backend {backend!r} is a real device, not simulated; build the station with "
+        "controller.assembly.build_devices, which wires real and simulated devices",
     )

@@ -29,10 +29,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from controller.assembly import build_control, build_devices, calibrate_tactile, open_station
 from controller.config_loader import require, validate_tree
 from controller.hardware.interfaces import FollowerState, LeaderState
 from controller.loop import ControlLoop, LoopConfig, StepRecord
-from controller.reflex import ReflexConfig, ReflexController, ReflexThresholds
+from controller.reflex import ReflexConfig, ReflexThresholds
 from controller.sim.operators import CARRY_PHASES, OperatorConfig, OperatorView, Phase, ScriptedOperator
 from controller.sim.outcome import (
     EpisodeOutcome,
@@ -46,8 +47,7 @@ from controller.sim.scenario import sample_scenario
 from controller.sim.station import STREAMS, SimStation, StationHardware
 from controller.sim.world import CupMode
 from controller.station_config import StationConfig
-from controller.tactile import TactileConfig, TactileProcessor, calibrate
-from controller.teleop import Teleoperation
+from controller.tactile import TactileConfig, TactileProcessor
 from controller.types import ControlMode, Frame, GripperCommand, GripperState, SideMetrics, TactileMetrics
 
 IMAGE_KEYS = ("front", "wrist", "tactile_left", "tactile_right")
@@ -167,11 +167,19 @@ class EpisodeRunner:
         episode's timeline and frames are unchanged). ``renderer``: a render process for this
         station config that draws the images while this process steps the episode (same frames)."""
         validate_tree(config)
+        if not config.station.devices.all_sim:
+            raise EpisodeError(
+                "headless episodes run faster than real time on the simulated station only; set every "
+                "[devices] backend to 'sim' (real devices run in the live station: `reflex-station serve`)"
+            )
         self.config = config
         self.hardware = hardware or StationHardware(config.station)
         self._wall = wall_clock
         self.scenario = sample_scenario(config.seed, config.object_name, config.disturbance)
-        self.station = SimStation(config.station, self.scenario, seed=config.seed, hardware=self.hardware)
+        self.devices = build_devices(config.station, scenario=self.scenario, seed=config.seed,
+                                     hardware=self.hardware)
+        assert self.devices.sim is not None
+        self.station: SimStation = self.devices.sim
         self.result: EpisodeResult | None = None
         self._renderer = renderer
         self._used = False
@@ -179,43 +187,17 @@ class EpisodeRunner:
     # --- set-up ------------------------------------------------------------------------------------
 
     def _calibrate(self) -> tuple[TactileProcessor, TactileProcessor, ReflexThresholds]:
-        st = self.station
-        needed = self.config.tactile.calibration_frames
-        collected: dict[str, list[Frame]] = {"left": [], "right": []}
-        last = {"left": -1, "right": -1}
-        sensors = {"left": st.tactile_left, "right": st.tactile_right}
-        reuse = self.hardware.calibration is not None
-        # Calibration phase: as many non-contact frames as calibration needs (the same span of time
-        # whether or not the frames are actually used).
-        span_s = st.tactile_left.phase_s + st.tactile_left.latency_s + needed * st.tactile_left.period_s
-        span_s = max(
-            span_s, st.tactile_right.phase_s + st.tactile_right.latency_s + needed * st.tactile_right.period_s
-        )
-        t = st.now_s
-        while t < span_s:
-            t = min(span_s, t + 1.0 / 60.0)
-            st.advance_to(t)
-            for side, sensor in sensors.items():
-                if reuse:
-                    last[side] = sensor.latest_seq()
-                    continue
-                for frame in sensor.frames_after(last[side]):
-                    collected[side].append(frame)
-                    last[side] = frame.seq
-        if self.hardware.calibration is not None:
-            left_cal, right_cal = self.hardware.calibration
-        else:
-            try:
-                left_cal = calibrate(collected["left"][:needed], self.config.tactile, "left")
-                right_cal = calibrate(collected["right"][:needed], self.config.tactile, "right")
-            except ValueError as exc:
-                raise EpisodeError(str(exc)) from exc
-            self.hardware.calibration = (left_cal, right_cal)
-        thresholds = ReflexThresholds.from_noise(self.config.reflex, left_cal.noise, right_cal.noise)
-        self._tactile_seq = dict(last)
+        try:
+            cal = calibrate_tactile(self.devices, self.config.tactile, reuse=self.hardware.calibration)
+        except ValueError as exc:  # CalibrationError
+            raise EpisodeError(str(exc)) from exc
+        self.hardware.calibration = (cal.left, cal.right)
+        self._calibration = cal
+        thresholds = ReflexThresholds.from_noise(self.config.reflex, cal.left.noise, cal.right.noise)
+        self._tactile_seq = dict(cal.last_seq)
         return (
-            TactileProcessor(left_cal, self.config.tactile),
-            TactileProcessor(right_cal, self.config.tactile),
+            TactileProcessor(cal.left, self.config.tactile),
+            TactileProcessor(cal.right, self.config.tactile),
             thresholds,
         )
 
@@ -235,9 +217,7 @@ class EpisodeRunner:
         cfg = self.config
         wall0 = self._wall()
         st = self.station
-        st.connect_all()
-        st.follower.enable()
-        st.follower.command_gripper(st.config.gripper_limits.opening_max_mm, cfg.reflex.effort_nm)
+        open_station(self.devices, st.config, cfg.reflex)
         left_proc, right_proc, thresholds = self._calibrate()
         # Every frame of these streams is read from here on: with a render process, render each as
         # it is exposed.
@@ -270,8 +250,8 @@ class EpisodeRunner:
 
         follower = st.follower
         initial = follower.read_state()
-        teleop = Teleoperation(st.config.teleop, st.config.joint_limits, cfg.mode, initial)
-        controller = ReflexController(cfg.reflex, thresholds, initial_opening_mm=initial.gripper_opening_mm)
+        control = build_control(st.config, cfg.reflex, self._calibration, cfg.mode, initial)
+        teleop, controller = control.teleop, control.controller
 
         def gripper_state() -> GripperState:
             s = follower.read_state()

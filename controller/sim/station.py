@@ -102,14 +102,17 @@ class SimStation:
         scenario: Scenario | None = None,
         seed: int | None = None,
         hardware: StationHardware | None = None,
+        simulate_all: bool = False,
     ) -> None:
+        """``simulate_all``: build every device simulated whatever ``[devices]`` says (the assembly,
+        ``controller.assembly.build_devices``, then uses only the ones selected as ``sim``)."""
         self.config = config or (hardware.config if hardware is not None else StationConfig())
         validate_tree(self.config)
         if hardware is not None and hardware.config != self.config:
             raise ValueError("the shared StationHardware was built for a different station config")
         for device in ("follower", "leader", "front_camera", "wrist_camera", "tactile_left", "tactile_right"):
             backend = getattr(self.config.devices, device)
-            if backend.value != "sim":
+            if backend.value != "sim" and not simulate_all:
                 raise unavailable_backend(device, backend.value)
         sim = self.config.sim
         self.seed = sim.seed if seed is None else seed

@@ -132,6 +132,17 @@ def estop(who: Operator, rt: Runtime) -> dict[str, Any]:
     return _ok(rt)
 
 
+class ReconnectBody(Strict):
+    device: str | None = Field(None, description="device name; default every faulted device")
+
+
+@router.post("/session/reconnect")
+def reconnect(who: Operator, rt: Runtime, body: ReconnectBody | None = None) -> dict[str, Any]:
+    """Reopen faulted devices (one click in the console); the station stays disarmed."""
+    faults = rt.reconnect((body or ReconnectBody()).device)
+    return _ok(rt, faults=faults)
+
+
 @router.post("/gripper/{direction}")
 def gripper(
     direction: Literal["close", "open"], who: Operator, rt: Runtime, body: GripperBody | None = None

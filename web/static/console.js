@@ -123,8 +123,11 @@ function applySession(s) {
   $("scripted-state").textContent = sc ? `scripted operator: ${sc.phase}` :
     (s.last_scripted ? `last run: ${s.last_scripted.finished ? "finished" : "stopped"}${s.last_scripted.outcome ? " (" + s.last_scripted.outcome + ")" : ""}` : "");
   if (s.devices) {
+    const faulted = Object.entries(s.devices).filter(([, d]) => d.fault);
     $("devices").innerHTML = Object.entries(s.devices).map(([n, d]) =>
-      `<span class="${d.connected ? "ok" : "bad"}" title="${escapeHtml(JSON.stringify(d))}">${n}</span>`).join("");
+      `<span class="${d.connected && !d.fault ? "ok" : "bad"}" data-testid="device-${n}" title="${escapeHtml(JSON.stringify(d))}">${n}${d.backend && d.backend !== "sim" ? " (" + escapeHtml(d.backend) + ")" : ""}</span>`).join("") +
+      (faulted.length ? `<div class="errors">${faulted.map(([n, d]) => escapeHtml(n + ": " + d.fault)).join("<br>")}</div><button id="reconnect" data-testid="reconnect">Reconnect</button>` : "");
+    if (faulted.length) $("reconnect").onclick = () => api("POST", "/session/reconnect").then(() => toast("devices reconnected; arm to resume")).catch(() => {});
   }
   const errs = (s.errors || []).slice(-3);
   if (s.loop && s.loop.error) errs.push("control loop: " + s.loop.error);
