@@ -45,7 +45,7 @@ from pathlib import Path
 
 from controller.config_loader import load_toml, require
 from controller.hardware.interfaces import GripperLimits, JointLimits
-from controller.hardware.opencv_camera.config import OpenCVCameraConfig
+from controller.hardware.opencv_camera.config import OpenCVCameraConfig, TactileCameraConfig
 from controller.hardware.piper.config import PiperFollowerConfig
 from controller.hardware.realsense.config import RealSenseCameraConfig
 from controller.hardware.so101_leader.config import SO101LeaderConfig
@@ -148,11 +148,6 @@ class SimConfig:
         )
 
 
-def _tactile_camera() -> OpenCVCameraConfig:
-    # MC-Tac / DIGIT-class sensors stream QVGA (hardware.md §3.2); the tactile pipeline wants 30 fps.
-    return OpenCVCameraConfig(width=320, height=240, fps=30.0)
-
-
 @dataclass(frozen=True, slots=True)
 class HardwareConfig:
     """Settings of the real drivers; only those of devices whose backend is real are used."""
@@ -162,8 +157,8 @@ class HardwareConfig:
     front_camera: OpenCVCameraConfig = field(default_factory=OpenCVCameraConfig)
     wrist_camera: OpenCVCameraConfig = field(default_factory=OpenCVCameraConfig)
     wrist_realsense: RealSenseCameraConfig = field(default_factory=RealSenseCameraConfig)
-    tactile_left: OpenCVCameraConfig = field(default_factory=_tactile_camera)
-    tactile_right: OpenCVCameraConfig = field(default_factory=_tactile_camera)
+    tactile_left: TactileCameraConfig = field(default_factory=TactileCameraConfig)
+    tactile_right: TactileCameraConfig = field(default_factory=TactileCameraConfig)
 
 
 @dataclass(frozen=True, slots=True)

@@ -123,13 +123,16 @@ class OpenCVCamera:
 
     def close(self) -> None:
         self._stop.set()
+        thread, self._thread = self._thread, None
         cap, self._cap = self._cap, None
+        # Let the reader leave read() first: releasing a capture mid-read is unsafe in FFmpeg/V4L2.
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(1.0)
         if cap is not None:
             with contextlib.suppress(Exception):
-                cap.release()  # also unblocks a reader stuck in read() on V4L2
-        if self._thread is not None:
-            self._thread.join(1.0)
-        self._thread = None
+                cap.release()  # a reader still stuck in read() (hung driver) is unblocked by this
+        if thread is not None and thread.is_alive():
+            thread.join(1.0)
 
     def latest_frame(self) -> Frame | None:
         if self._thread is None:

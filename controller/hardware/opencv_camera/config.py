@@ -37,3 +37,12 @@ class OpenCVCameraConfig:
         require(0.05 <= self.stale_after_s <= 10.0, "stale_after_s", "must be 0.05..10 s")
         require(1 <= self.max_failures <= 1000, "max_failures", "must be 1..1000")
         require(0.1 <= self.connect_timeout_s <= 30.0, "connect_timeout_s", "must be 0.1..30 s")
+
+
+@dataclass(frozen=True, slots=True)
+class TactileCameraConfig(OpenCVCameraConfig):
+    """A vision-based tactile sensor as a UVC camera: QVGA at 30 fps (MC-Tac / DIGIT class,
+    hardware.md §3.2), the size the tactile pipeline is tuned for."""
+
+    width: int = 320
+    height: int = 240

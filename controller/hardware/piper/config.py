@@ -15,7 +15,8 @@ class PiperFollowerConfig:
     ``speed_pct`` the firmware's joint speed limit (``MotionCtrl_2`` ``move_spd_rate_ctrl``,
     0–100 % of the joints' maximum speed), the gentle default suits teleoperation next to a fragile
     object; ``feedback_timeout_s``: joint or gripper feedback older than this is a device fault (the
-    arm sends it at 200 Hz, hardware.md §2.6, so 50 ms is ten frames missed); ``min_feedback_hz``
+    arm sends it at 200 Hz, hardware.md §2.6, so 100 ms is twenty frames missed: margin for the
+    SDK's Python reader thread on a busy host); ``min_feedback_hz``
     the rate below which ``doctor`` and ``connect`` complain (the reflex needs ≥ 100 Hz)."""
 
     can_name: str = "can0"
@@ -23,7 +24,7 @@ class PiperFollowerConfig:
     judge_flag: bool = True
     speed_pct: int = 30
     enable_timeout_s: float = 2.0
-    feedback_timeout_s: float = 0.05
+    feedback_timeout_s: float = 0.1
     connect_timeout_s: float = 1.0
     min_feedback_hz: float = 100.0
 

@@ -80,12 +80,7 @@ class PiperFollower:
         except Exception as exc:  # the SDK raises ConnectionError / ValueError / OSError
             raise DeviceError(self.name, f"cannot open CAN interface {cfg.can_name!r}: {exc}") from exc
         self._piper = piper
-        deadline = self._clock() + cfg.connect_timeout_s
-        while self._clock() < deadline:
-            if self._feedback_age_s() <= cfg.feedback_timeout_s:
-                break
-            time.sleep(0.005)
-        else:
+        if not self._wait_for_feedback():
             self._disconnect_port()
             raise DeviceError(
                 self.name,
@@ -102,11 +97,19 @@ class PiperFollower:
     def reconnect(self) -> None:
         """After a fault: keep the SDK's port when feedback flows again (cable back, bus-off
         recovered by the kernel's ``restart-ms``), else reopen it. The arm comes back disabled."""
-        if self._piper is not None and self._feedback_age_s() <= self.config.feedback_timeout_s:
-            self._enabled = all(self._piper.GetArmEnableStatus())
+        if self._piper is not None and self._wait_for_feedback():
+            self._enabled = False  # enable() again (arming) re-sends the mode frames
             return
         self.close()
         self.connect()
+
+    def _wait_for_feedback(self) -> bool:
+        deadline = self._clock() + self.config.connect_timeout_s
+        while self._clock() < deadline:
+            if self._feedback_age_s() <= self.config.feedback_timeout_s:
+                return True
+            time.sleep(0.005)
+        return False
 
     def _disconnect_port(self) -> None:
         piper, self._piper = self._piper, None
