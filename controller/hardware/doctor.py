@@ -189,7 +189,8 @@ def check_follower(config: StationConfig) -> list[Check]:
     return [Check("follower", True, detail)]
 
 
-def check_camera(name: str, config: StationConfig, grab_s: float = 1.0) -> list[Check]:
+def check_camera(name: str, config: StationConfig, grab_s: float = 1.0,
+                 capture_factory: Any = None) -> list[Check]:
     backend = getattr(config.devices, name)
     if backend is Backend.REALSENSE:
         from controller.hardware.realsense import RealSenseCamera
@@ -207,7 +208,7 @@ def check_camera(name: str, config: StationConfig, grab_s: float = 1.0) -> list[
             return [Check(name, False, f"{path} does not exist", fix)]
         if not os.access(path, os.R_OK):
             return [Check(name, False, f"no permission to read {path}", "sudo usermod -aG video $USER")]
-        cam = OpenCVCamera(cam_cfg, name)
+        cam = OpenCVCamera(cam_cfg, name, capture_factory=capture_factory)
     checks: list[Check] = []
     if path.startswith("/dev/video"):
         checks.append(Check(name, False, f"{path} is numbered by plug order and can swap with another camera",
@@ -237,8 +238,10 @@ def check_camera(name: str, config: StationConfig, grab_s: float = 1.0) -> list[
     return checks
 
 
-def run_doctor(config: StationConfig, grab_s: float = 1.0) -> tuple[list[str], list[Check]]:
-    """(inventory lines, checks of the configured real devices)."""
+def run_doctor(config: StationConfig, grab_s: float = 1.0,
+               capture_factories: dict[str, Any] | None = None) -> tuple[list[str], list[Check]]:
+    """(inventory lines, checks of the configured real devices); ``capture_factories`` replace
+    ``cv2.VideoCapture`` per camera (tests)."""
     inventory = ["serial ports: " + (", ".join(serial_ports()) or "none"),
                  "CAN interfaces: " + (", ".join(
                      f"{i['name']} ({i['operstate']}" + (f", {i['state']}" if i.get("state") else "")
@@ -253,7 +256,7 @@ def run_doctor(config: StationConfig, grab_s: float = 1.0) -> tuple[list[str], l
         checks += check_follower(config)
     for name in ("front_camera", "wrist_camera", "tactile_left", "tactile_right"):
         if getattr(devices, name) is not Backend.SIM:
-            checks += check_camera(name, config, grab_s)
+            checks += check_camera(name, config, grab_s, (capture_factories or {}).get(name))
     simulated = devices.simulated()
     if simulated:
         checks.append(Check("simulated", True, ", ".join(simulated)))
