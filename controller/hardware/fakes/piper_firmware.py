@@ -40,6 +40,8 @@ class FakePiperFirmware:
         self.silent = False
         self.received: dict[int, int] = {}
         self.gripper_commands: list[tuple[int, int, int]] = []
+        self.cycles_sent = 0
+        """Feedback cycles actually sent (a loaded host may not keep ``feedback_hz``)."""
         self.object_width_um: float | None = None
         """A rigid object between the fingers: the gripper stops at this width and reports effort."""
         self._bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
@@ -138,6 +140,8 @@ class FakePiperFirmware:
                 frames = [] if self.silent else self._feedback(cycle)
             for frame in frames:
                 self._bus.send(frame)
+            if frames:
+                self.cycles_sent += 1
             cycle += 1
             next_t += self.period_s
             delay = next_t - time.monotonic()
