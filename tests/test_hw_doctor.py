@@ -100,12 +100,15 @@ device_id = "bench-leader"
 calibration_dir = "{tmp_path / 'cal'}"
 [hardware.leader.bus]
 port = "{servos.port}"
+timeout_s = 0.2
 """)
         import threading
 
         stop = threading.Event()
 
-        def sweep():  # the operator moves every joint while the command records ranges
+        def sweep():  # the operator moves every joint once the homing pose has been read
+            while servos.servos[1].registers["Homing_Offset"] == 0 and not stop.is_set():
+                time.sleep(0.005)
             k = 0
             while not stop.is_set():
                 k += 1
@@ -113,17 +116,16 @@ port = "{servos.port}"
                 time.sleep(0.02)
 
         mover = threading.Thread(target=sweep, daemon=True)
-        # the homing read happens before the sweep starts: start moving after a moment
-        timer = threading.Timer(0.3, mover.start)
-        timer.start()
+        mover.start()
         try:
             code = main(["calibrate", "leader", "--config", config, "--no-prompt", "--quiet",
                          "--sweep-s", "1.0"])
         finally:
             stop.set()
-            timer.cancel()
-    out = capsys.readouterr().out
-    assert code == 0, out
+            mover.join(1.0)
+    captured = capsys.readouterr()
+    out = captured.out
+    assert code == 0, captured.err
     path = tmp_path / "cal" / "so101_leader" / "bench-leader.json"
     assert f"saved {path}" in out
     data = json.loads(path.read_text())

@@ -6,7 +6,8 @@ than ``feedback_timeout_s`` — unplugged adapter, CAN bus-off, arm powered down
 ``DeviceError`` so the station faults instead of acting on a frozen reading. Units: the SDK takes
 and reports joints in 0.001°, the gripper opening in 0.001 mm and its effort in 0.001 N·m.
 
-The SDK caches one interface per CAN name (singleton, hardware.md §2.1): reconnecting reuses it.
+The SDK caches one interface per CAN name (singleton, hardware.md §2.1); its port stays open for the
+process and every connect or reconnect reuses it while feedback flows.
 """
 
 from __future__ import annotations
@@ -35,6 +36,11 @@ _RESUME = 0x02
 _GRIPPER_ENABLE = 0x01
 _GRIPPER_DISABLE = 0x00
 ARM_STATUS_ESTOP = 0x01
+
+_OPEN_PORTS: dict[str, object] = {}
+"""CAN name → the SDK interface whose port is open in this process. piper_sdk keeps one interface
+per CAN name, and its reader thread blocks in ``recv()`` without a timeout, so a port closed and
+reopened can be left without a reader: the port is opened once and shared by every connect."""
 
 
 class PiperFollower:
@@ -73,15 +79,19 @@ class PiperFollower:
         if self._piper is not None:
             return
         cfg = self.config
-        try:
-            piper = C_PiperInterface_V2(cfg.can_name, judge_flag=cfg.judge_flag, can_auto_init=False)
-            piper.CreateCanBus(cfg.can_name, bustype=cfg.bustype, judge_flag=cfg.judge_flag)
-            piper.ConnectPort(can_init=False, piper_init=False)
-        except Exception as exc:  # the SDK raises ConnectionError / ValueError / OSError
-            raise DeviceError(self.name, f"cannot open CAN interface {cfg.can_name!r}: {exc}") from exc
+        piper = _OPEN_PORTS.get(cfg.can_name)
+        if piper is None:
+            try:
+                piper = C_PiperInterface_V2(cfg.can_name, judge_flag=cfg.judge_flag, can_auto_init=False)
+                piper.CreateCanBus(cfg.can_name, bustype=cfg.bustype, judge_flag=cfg.judge_flag)
+                piper.ConnectPort(can_init=False, piper_init=False)
+            except Exception as exc:  # the SDK raises ConnectionError / ValueError / OSError
+                raise DeviceError(self.name, f"cannot open CAN interface {cfg.can_name!r}: {exc}") from exc
+            _OPEN_PORTS[cfg.can_name] = piper
         self._piper = piper
         if not self._wait_for_feedback():
-            self._disconnect_port()
+            self._piper = None
+            self._reopen_port_next_time()
             raise DeviceError(
                 self.name,
                 f"no feedback frames on {cfg.can_name} within {cfg.connect_timeout_s:g} s "
@@ -91,16 +101,21 @@ class PiperFollower:
         self._estopped = piper.GetArmStatus().arm_status.arm_status == ARM_STATUS_ESTOP
 
     def close(self) -> None:
+        """Stop using the arm. The SDK's CAN port stays open for this process (see ``_OPEN_PORTS``)."""
         self._enabled = False
-        self._disconnect_port()
+        self._piper = None
 
     def reconnect(self) -> None:
         """After a fault: keep the SDK's port when feedback flows again (cable back, bus-off
         recovered by the kernel's ``restart-ms``), else reopen it. The arm comes back disabled."""
-        if self._piper is not None and self._wait_for_feedback():
+        if self._piper is None:
+            self.connect()
+            return
+        if self._wait_for_feedback():
             self._enabled = False  # enable() again (arming) re-sends the mode frames
             return
-        self.close()
+        self._piper = None
+        self._reopen_port_next_time()
         self.connect()
 
     def _wait_for_feedback(self) -> bool:
@@ -111,8 +126,9 @@ class PiperFollower:
             time.sleep(0.005)
         return False
 
-    def _disconnect_port(self) -> None:
-        piper, self._piper = self._piper, None
+    def _reopen_port_next_time(self) -> None:
+        """Drop the process's port for this CAN name (a dead adapter): the next connect opens a new bus."""
+        piper = _OPEN_PORTS.pop(self.config.can_name, None)
         if piper is not None:
             with contextlib.suppress(Exception):  # closing a dead bus must not raise
                 piper.DisconnectPort()
