@@ -112,9 +112,12 @@ def runtime_source(runtime: Any) -> StateSource:
 
     def read() -> SceneState | None:
         try:
-            return SceneState.from_pose(runtime.arm_pose())
+            pose = runtime.arm_pose()
         except RuntimeConflict:
             return None
+        if pose.get("cup") is None:  # every device real: no simulated scene to draw
+            return None
+        return SceneState.from_pose(pose)
 
     return read
 

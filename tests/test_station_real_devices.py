@@ -18,6 +18,7 @@ from controller.hardware.fakes.servo_bus import FakeServoBus
 from controller.hardware.fakes.video import VideoFileCapture
 from controller.hardware.so101_leader import LeaderCalibration, MotorCalibration
 from controller.hardware.so101_leader.leader import JOINTS
+from controller.reflex import ReflexConfig
 from controller.sim.tactile_render import ContactState, GelRenderer, RendererConfig
 from controller.station_config import StationConfig
 from server.runtime import RuntimeConfig, RuntimeConflict, StationRuntime
@@ -80,7 +81,10 @@ def rig(tmp_path, videos):
         },
     })
     factories = {name: (lambda cfg: VideoFileCapture(cfg.path, fps=30.0)) for name in videos}
-    runtime = StationRuntime(RuntimeConfig(data_dir=tmp_path / "data", station=station),
+    # The shared 2-core test host can starve the tactile threads for several periods; a 1 s
+    # staleness horizon keeps the reflex from faulting on that (the device faults are what is tested).
+    reflex = ReflexConfig(stale_after_periods=25.0)
+    runtime = StationRuntime(RuntimeConfig(data_dir=tmp_path / "data", station=station, reflex=reflex),
                              capture_factories=factories)
     try:
         runtime.start()
@@ -138,8 +142,10 @@ def test_a_can_fault_faults_the_reflex_within_two_ticks_and_reconnect_recovers(r
     runtime, firmware, servos = rig
     runtime.arm()
     servos.set_actual({6: GRIPPER_CLOSED})  # the operator closes the leader: the reflex closes
-    assert _wait(lambda: (r := runtime._rig.loop.latest()) is not None and r.state == "closing", 10.0)
     rig_ = runtime._rig
+    closing = _wait(lambda: (r := rig_.loop.latest()) is not None and r.state == "closing", 10.0)
+    seen = [(r.state, r.events, r.metrics.error) for r in rig_.loop.history(300) if r.events]
+    assert closing, seen
     before = rig_.loop.latest().step
     firmware.silent = True  # CAN cable pulled / bus-off: no more feedback frames
     assert _wait(lambda: runtime.session_state()["devices"]["follower"]["fault"] is not None, 2.0)
