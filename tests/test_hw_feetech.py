@@ -21,6 +21,7 @@ from controller.hardware.feetech.protocol import (
 from controller.hardware.interfaces import DeviceError
 from controller.hardware.so101_leader import (
     LeaderCalibration,
+    MotorCalibration,
     SO101Leader,
     SO101LeaderConfig,
     calibrate_leader,
@@ -146,6 +147,15 @@ def test_calibration_saved_per_device_and_leader_reads_radians(servos, tmp_path)
             leader.read_state()
     finally:
         leader.close()
+
+
+def test_leader_refuses_a_calibration_that_does_not_match_the_servos(servos, tmp_path):
+    cfg = SO101LeaderConfig(bus=FeetechBusConfig(port=servos.port), calibration_dir=str(tmp_path))
+    motors = {name: MotorCalibration(sid, 0, 0, 1500, 2500) for sid, name in enumerate(JOINTS, start=1)}
+    LeaderCalibration(motors).save(cfg.calibration_path)
+    servos.servos[3].registers["Homing_Offset"] = 120  # a re-flashed elbow servo
+    with pytest.raises(DeviceError, match=r"servo 3 \(elbow_flex\) has homing offset 120"):
+        SO101Leader(cfg).connect()
 
 
 def test_leader_without_calibration_says_how_to_make_one(servos, tmp_path):

@@ -48,6 +48,18 @@ class SO101Leader:
                 model = self.bus.ping(sid)
                 if model != 777:
                     raise DeviceError(self.name, f"servo {sid} is model {model}, expected STS3215 (777)")
+            for name, sid in zip(JOINTS, self.config.motor_ids, strict=True):
+                # lerobot's is_calibrated: the file must match what the servos hold (a swapped or
+                # re-flashed servo reads differently and would map to the wrong angles).
+                offset = self.bus.read(sid, "Homing_Offset")
+                expected = self.calibration.motors[name].homing_offset
+                if offset != expected:
+                    raise DeviceError(
+                        self.name,
+                        f"servo {sid} ({name}) has homing offset {offset}, the calibration file "
+                        f"{self.config.calibration_path} says {expected}; "
+                        "run `reflex-station calibrate leader`",
+                    )
             for sid in self.config.motor_ids:
                 self.bus.write(sid, "Torque_Enable", 0)  # the operator back-drives the leader
                 self.bus.write(sid, "Lock", 0)
