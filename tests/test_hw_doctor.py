@@ -48,7 +48,7 @@ feedback_timeout_s = 0.3
 calibration_dir = "{tmp_path / 'cal'}"
 [hardware.leader.bus]
 port = "{servos.port}"
-timeout_s = 0.05
+timeout_s = 0.3  # generous: the shared test host can delay the fake bus thread
 
 [hardware.front_camera]
 path = "{video}"

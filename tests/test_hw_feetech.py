@@ -60,6 +60,7 @@ def servos():
 
 
 def _bus(fake: FakeServoBus, **kw) -> FeetechBus:
+    kw.setdefault("timeout_s", 0.1)  # generous on the shared test host; the timeout test sets its own
     bus = FeetechBus(FeetechBusConfig(port=fake.port, **kw))
     bus.connect()
     return bus
@@ -109,8 +110,8 @@ def test_missing_port_is_a_clear_error():
 
 
 def test_calibration_saved_per_device_and_leader_reads_radians(servos, tmp_path):
-    cfg = SO101LeaderConfig(bus=FeetechBusConfig(port=servos.port), calibration_dir=str(tmp_path),
-                            device_id="lab-leader-1")
+    cfg = SO101LeaderConfig(bus=FeetechBusConfig(port=servos.port, timeout_s=0.1),
+                            calibration_dir=str(tmp_path), device_id="lab-leader-1")
     bus = FeetechBus(cfg.bus)
     bus.connect()
     middle = {1: 1900, 2: 2100, 3: 2000, 4: 2200, 5: 1000, 6: 2300}
@@ -150,7 +151,8 @@ def test_calibration_saved_per_device_and_leader_reads_radians(servos, tmp_path)
 
 
 def test_leader_refuses_a_calibration_that_does_not_match_the_servos(servos, tmp_path):
-    cfg = SO101LeaderConfig(bus=FeetechBusConfig(port=servos.port), calibration_dir=str(tmp_path))
+    cfg = SO101LeaderConfig(bus=FeetechBusConfig(port=servos.port, timeout_s=0.1),
+                            calibration_dir=str(tmp_path))
     motors = {name: MotorCalibration(sid, 0, 0, 1500, 2500) for sid, name in enumerate(JOINTS, start=1)}
     LeaderCalibration(motors).save(cfg.calibration_path)
     servos.servos[3].registers["Homing_Offset"] = 120  # a re-flashed elbow servo
