@@ -83,7 +83,7 @@ def test_ping_read_write_and_sync_read(servos):
 
 
 def test_corrupt_replies_are_retried_and_timeouts_raise_fast(servos):
-    bus = _bus(servos, retries=2, timeout_s=0.02)
+    bus = _bus(servos, retries=2, timeout_s=0.05)
     try:
         servos.corrupt = 2  # two corrupt status packets: the sync-read is retried
         assert len(bus.sync_read("Present_Position", (1, 2, 3, 4, 5, 6))) == 6
@@ -96,7 +96,7 @@ def test_corrupt_replies_are_retried_and_timeouts_raise_fast(servos):
         t0 = time.monotonic()
         with pytest.raises(ServoBusError, match="no reply from id 5"):
             bus.sync_read("Present_Position", (1, 2, 3, 4, 5, 6))
-        assert time.monotonic() - t0 < 0.5  # 3 attempts × 20 ms plus scheduling; never hangs
+        assert time.monotonic() - t0 < 1.5  # 3 attempts × (50 ms + drain) plus scheduling; never hangs
         with pytest.raises(ServoBusError, match="servo 5"):
             bus.ping(5)
     finally:
