@@ -21,6 +21,7 @@ PROG = "reflex-station"
 SUBCOMMAND_MODULES: tuple[str, ...] = (
     "controller.collect",
     "experiment.cli",
+    "controller.hardware.cli",
     "server.serve",
     "storage.fsck",
     "storage.index.reindex",
