@@ -32,6 +32,7 @@ from controller.hardware.interfaces import GripperLimits, JointLimits
 from controller.sim.cameras import CameraConfig
 from controller.sim.cup import CUPS
 from controller.sim.tactile_render import RendererConfig
+from controller.sim.timing import StreamTiming
 from controller.sim.world import WorldConfig
 from controller.teleop import TeleopConfig
 
@@ -89,6 +90,8 @@ class TactileSensorConfig:
     """Exposure to host arrival of a 320x240 UVC frame."""
     phase_s: float = 0.0
     renderer: RendererConfig = field(default_factory=RendererConfig)
+    timing: StreamTiming = field(default_factory=StreamTiming)
+    """Latency jitter and dropped frames (docs/simulation.md, "Streams")."""
 
     def validate(self) -> None:
         require(1.0 <= self.fps <= 240.0, "fps", "must be 1..240")

@@ -12,14 +12,23 @@ import pytest
 from controller.hardware import JointLimits
 from controller.sim import kinematics as K
 from controller.sim.arm import ArmConfig, ArmSim
-from controller.sim.contact import GraspState, Loads, PadConfig, contact_valid, step_grasp
+from controller.sim.contact import (
+    GraspState,
+    Loads,
+    PadConfig,
+    contact_valid,
+    squeeze_for_contact_force_m,
+    static_contact_force_n,
+    step_grasp,
+)
 from controller.sim.cup import GRAVITY_M_S2, PAPER_CUP, PLASTIC_CUP, DamageState, time_to_irreversible_s
 from controller.sim.gripper import GripperConfig, GripperSim
 from controller.sim.outcome import Outcome, judge_outcome
 from controller.sim.scenario import sample_scenario
 from controller.sim.world import CupMode, SimWorld
 
-CUP = PLASTIC_CUP
+CUP = replace(PLASTIC_CUP, relaxation_fraction=0.0)
+"""The friction cases below are computed by hand without the wall's stress relaxation (tested apart)."""
 PAD = PadConfig()
 DT = 0.002
 
@@ -84,7 +93,8 @@ def _grasp(height_m: float = 0.04) -> GraspState:
 
 
 def _opening_for(force_n: float, cup=CUP, height_m: float = 0.04) -> float:
-    return cup.diameter_at(height_m) - cup.squeeze_for_force_m(force_n)
+    # Wall and both gels in series: the opening is the wall's squeeze plus each gel's 2·N/k_gel.
+    return cup.diameter_at(height_m) - squeeze_for_contact_force_m(cup, PAD, force_n)
 
 
 def _gravity(cup=CUP) -> Loads:
@@ -133,7 +143,8 @@ def test_slip_on_the_tapered_cup_wedges_itself_again():
     # cover the extra squeeze N_min needs; while sliding, kinetic friction balances the weight only at
     # N_k = m g / (2 μ_k), and a mass on that rising "spring" stops at most twice as far (from rest).
     def slide_to(force_n: float) -> float:
-        return (CUP.squeeze_for_force_m(force_n) - CUP.squeeze_for_force_m(start)) / (2 * CUP.taper_slope)
+        extra = squeeze_for_contact_force_m(CUP, PAD, force_n) - squeeze_for_contact_force_m(CUP, PAD, start)
+        return extra / (2 * CUP.taper_slope)
 
     n_k = CUP.mass_kg * GRAVITY_M_S2 / (2 * CUP.mu_kinetic)
     slid = g.grasp_height_m() - 0.04
@@ -170,7 +181,7 @@ def test_load_along_the_closing_axis_shifts_force_between_fingers():
 
 
 def test_gripper_first_order_lag_speed_limit_and_effort_stop():
-    cfg = GripperConfig()
+    cfg = GripperConfig.ideal()
     g = GripperSim(cfg, np.random.default_rng(0), initial_mm=50.0)
     g.command(49.0, 1.0)
     steps = round(cfg.time_constant_s / DT)
@@ -283,12 +294,14 @@ def _pick_and_place(squeeze_mm: float, seed: int = 0):
 
 
 def test_world_pick_and_place_with_a_sound_grasp_is_stable():
-    world = _pick_and_place(squeeze_mm=2.0)
+    world = _pick_and_place(squeeze_mm=3.0)
     assert world.mode is CupMode.ON_TABLE and world.track.lifted
     assert world.cup_bottom[0] == pytest.approx(world.scenario.place_x_m, abs=0.01)
     assert world.cup_bottom[1] == pytest.approx(world.scenario.place_y_m, abs=0.01)
     outcome = judge_outcome(world)
     assert outcome.label is Outcome.STABLE, outcome.reasons
+    # 3 mm of total squeeze: ≈ 1.9 mm in the wall and 1.15 mm in the two gels, ≈ 0.24 N.
+    assert outcome.max_force_n == pytest.approx(static_contact_force_n(world.cup, PAD, 0.003), rel=0.15)
     assert 0.2 < outcome.max_force_n < 0.5 and not outcome.deformed
 
 
@@ -297,7 +310,7 @@ def test_world_without_grip_leaves_the_cup_and_squeezing_hard_deforms_it():
     missed = _pick_and_place(squeeze_mm=-11.0)
     assert not missed.track.lifted
     assert judge_outcome(missed).label is Outcome.DROP
-    crushed = _pick_and_place(squeeze_mm=6.0)
+    crushed = _pick_and_place(squeeze_mm=10.0)  # ≈ 1.05 N with the gels in series
     outcome = judge_outcome(crushed)
     assert outcome.deformed and outcome.label is Outcome.LOOSE
     assert "irreversible_deformation" in outcome.reasons

@@ -16,7 +16,7 @@ the outline at the grasp line; an irreversible dent adds a crease.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -24,6 +24,7 @@ import numpy as np
 from controller.config_loader import require
 from controller.sim.cup import CupModel
 from controller.sim.kinematics import joint_positions
+from controller.sim.timing import StreamTiming
 from controller.sim.world import CupMode, WorldSnapshot
 
 _NOISE_BANK = 4
@@ -51,6 +52,8 @@ class CameraConfig:
     """Offset of this camera's exposure clock (cameras are not synchronized)."""
     hfov_deg: float = 69.0
     noise_sigma: float = 2.0
+    timing: StreamTiming = field(default_factory=StreamTiming)
+    """Latency jitter and dropped frames (docs/simulation.md, "Streams")."""
 
     def validate(self) -> None:
         require(32 <= self.width <= 4096, "width", "must be 32..4096 pixels")

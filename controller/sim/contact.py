@@ -11,8 +11,11 @@ relative coordinates:
 
 The pad centre is the origin. The grasp line (the pads' centre line) meets the cup axis at axial
 height ``h = (0 − p)·u`` above the bottom, where the wall diameter is ``D(h)``; the diametral squeeze
-is ``δ = D(h) − w``. The normal force follows the cup's wall law, shared by both fingers and shifted
-between them by the load along the closing axis.
+is ``δ = D(h) − w``. It is shared between the wall and the two gels in series: ``δ = δ_wall + 2 N /
+k_gel`` (each gel is pressed in by ``N / k_gel``, the dimple the tactile renderer draws); the wall
+carries ``N = (1 − g) N_el(δ_wall) + m + c δ_wall'`` with the cup's elastic law ``N_el``, its
+stress-relaxation branch ``m`` (``dm/dt = g dN_el/dt − m / τ``) and damping ``c``. The normal force is
+shared by both fingers and shifted between them by the load along the closing axis.
 
 Friction: both pads together resist a tangential force and a torsion about the closing axis with an
 elliptical limit surface (soft-finger contact)::
@@ -62,6 +65,11 @@ class PadConfig:
     shear_stiffness_n_per_m: float = 400.0
     """Tangential stiffness of the gel under one patch: 17 mN (half the cup's weight) drags the
     gel surface 43 µm ≈ 0.6 px."""
+    normal_stiffness_n_per_m: float = 417.0
+    """Normal stiffness of the gel under one patch, in series with the wall: 1 / (2.4 mm/N), the
+    dimple depth the tactile renderer draws (``indent_depth_per_n`` 0.20 of the 12 mm half-width per
+    newton), so the mechanics and the images agree; a 55 Shore 00 gel layer estimate gives 400–900
+    N/m (docs/simulation.md)."""
     slip_flicker: float = 0.35
     """Stick–slip fluctuation of the gel's shear while sliding, as a fraction of its saturated value."""
     slip_flicker_length_m: float = 0.0003
@@ -79,6 +87,7 @@ class PadConfig:
             "patch_length_m",
             "patch_ref_force_n",
             "shear_stiffness_n_per_m",
+            "normal_stiffness_n_per_m",
             "slip_flicker_length_m",
             "max_tilt_rad",
         ):
@@ -151,6 +160,12 @@ class GraspState:
     friction_torque_nm: float = 0.0
     slip_distance_m: float = 0.0
     """Total sliding path length of the contact (translation + torsion at r_eff)."""
+    wall_squeeze_m: float = math.nan
+    """δ_wall: the wall's share of the squeeze (NaN until the first step solves it)."""
+    elastic_n: float = 0.0
+    """N_el(δ_wall) of the last step."""
+    relaxation_n: float = 0.0
+    """m: the stress-relaxation branch of the wall force."""
     flicker_phase: float = 0.0
     flicker_value: float = 0.0
     _axis_psi: float = field(default=math.nan, repr=False, compare=False)
@@ -211,10 +226,8 @@ def step_grasp(
     """Advance the grasped cup by ``dt_s`` under ``loads`` with the fingers at ``opening_m``."""
     h = grasp.grasp_height_m()
     squeeze = cup.diameter_at(h) - opening_m
-    previous_squeeze = grasp.squeeze_m
-    squeeze_rate = (squeeze - previous_squeeze) / dt_s if dt_s > 0 else 0.0
     grasp.squeeze_m = squeeze
-    force = cup.wall_force_n(squeeze, squeeze_rate, buckled)
+    force = _series_wall_force(cup, pad, grasp, squeeze, dt_s, buckled)
     left = max(0.0, force + 0.5 * loads.fy) if force > 0.0 else 0.0
     right = max(0.0, force - 0.5 * loads.fy) if force > 0.0 else 0.0
     grasp.force_n = force
@@ -294,6 +307,79 @@ def step_grasp(
     if grasp.flicker_phase >= 1.0:
         grasp.flicker_phase %= 1.0
         grasp.flicker_value = flicker_draw
+
+
+def _series_wall_force(
+    cup: CupModel, pad: PadConfig, grasp: GraspState, squeeze_m: float, dt_s: float, buckled: bool
+) -> float:
+    """Normal force of the wall and gels in series at a total squeeze, stepping the relaxation."""
+    if squeeze_m <= 0.0:
+        grasp.wall_squeeze_m = 0.0
+        grasp.elastic_n = 0.0
+        grasp.relaxation_n = 0.0
+        return 0.0
+    first = math.isnan(grasp.wall_squeeze_m)
+    previous = squeeze_m if first else grasp.wall_squeeze_m
+    g = cup.relaxation_fraction
+    decay = 1.0 / (1.0 + dt_s / cup.relaxation_time_s) if dt_s > 0 else 1.0
+    # Implicit in the relaxation branch: m_new = decay (m + g (N_el_new − N_el_old)).
+    # Then N = (1 − g) N_el_new + m_new = (1 − g + g decay) N_el_new + decay (m − g N_el_old).
+    m_old, el_old = (0.0, 0.0) if first else (grasp.relaxation_n, grasp.elastic_n)
+    gain = 1.0 - g + g * decay  # effective weight of N_el_new in N
+    offset = decay * (m_old - g * el_old)
+    damping = 0.0 if first or dt_s <= 0 else cup.damping_ns_per_m / dt_s
+    # Solve with the effective elastic weight ``gain`` (pass it through a scaled cup).
+    x = _solve_wall_squeeze_weighted(cup, pad, squeeze_m, gain, offset, damping, previous, buckled, previous)
+    el_new = cup.elastic_force_n(x, buckled)
+    force = max(0.0, gain * el_new + offset + damping * (x - previous))
+    grasp.wall_squeeze_m = x
+    grasp.elastic_n = el_new
+    grasp.relaxation_n = decay * (m_old + g * (el_new - el_old))
+    return force
+
+
+def _solve_wall_squeeze_weighted(
+    cup: CupModel, pad: PadConfig, squeeze_m: float, weight: float, offset_n: float,
+    damping_n_per_m: float, previous_m: float, buckled: bool, guess_m: float,
+) -> float:
+    """δ_wall with ``δ_wall + 2 max(0, weight N_el(δ_wall) + offset + damping (δ_wall − previous))
+    / k_gel = squeeze`` (monotonic: Newton from ``guess``, kept in [0, squeeze])."""
+    k0 = cup.stiffness_n_per_m * (cup.buckled_stiffness_factor if buckled else 1.0)
+    ds2 = cup.stiffening_m * cup.stiffening_m
+    compliance = 2.0 / pad.normal_stiffness_n_per_m
+    x = min(max(guess_m, 0.0), squeeze_m)
+    for _ in range(25):
+        n = weight * k0 * x * (1.0 + x * x / ds2) + offset_n + damping_n_per_m * (x - previous_m)
+        if n <= 0.0:
+            # No push on the gels: the whole squeeze is the wall's (released faster than it recovers).
+            if x >= squeeze_m:
+                break
+            x, step = squeeze_m, squeeze_m - x
+            continue
+        f = x + compliance * n - squeeze_m
+        df = 1.0 + compliance * (weight * k0 * (1.0 + 3.0 * x * x / ds2) + damping_n_per_m)
+        step = f / df
+        x = min(max(x - step, 0.0), squeeze_m)
+        if abs(step) < 1e-11:
+            break
+    return x
+
+
+def static_contact_force_n(cup: CupModel, pad: PadConfig, squeeze_m: float, buckled: bool = False) -> float:
+    """Unrelaxed normal force of wall and gels in series at a total squeeze (no damping)."""
+    if squeeze_m <= 0.0:
+        return 0.0
+    x = _solve_wall_squeeze_weighted(cup, pad, squeeze_m, 1.0, 0.0, 0.0, 0.0, buckled, squeeze_m)
+    return cup.elastic_force_n(x, buckled)
+
+
+def squeeze_for_contact_force_m(
+    cup: CupModel, pad: PadConfig, force_n: float, buckled: bool = False
+) -> float:
+    """Total squeeze (finger opening below the wall diameter) for an unrelaxed normal force."""
+    if force_n <= 0.0:
+        return 0.0
+    return cup.squeeze_for_force_m(force_n, buckled) + 2.0 * force_n / pad.normal_stiffness_n_per_m
 
 
 def finger_contacts(cup: CupModel, pad: PadConfig, grasp: GraspState) -> tuple[FingerContact, FingerContact]:

@@ -12,6 +12,9 @@ Wall law (lumped Kelvin–Voigt across the diameter, hardware.md §5.2, made non
 δ is the diametral squeeze (grasp diameter minus finger opening). A thin ring first ovalizes (soft,
 linear) and stiffens as the flattened wall starts to carry membrane load, hence the cubic term.
 
+Stress relaxation (standard linear solid): under a held squeeze the elastic force decays by the
+fraction ``g`` with time constant ``τ``; ``contact.step_grasp`` integrates it.
+
 Damage (irreversible deformation): a creep integral of the load above a yield level,
 
     dD/dt = ((N - N_yield) / (N_ref - N_yield))^p / t_ref      for N > N_yield
@@ -64,6 +67,11 @@ class CupModel:
     damage_exponent: float = 2.0
     buckled_stiffness_factor: float = 0.6
     """A permanently dented wall is softer: k0 is scaled by this once D ≥ 1."""
+    relaxation_fraction: float = 0.3
+    """g: share of the elastic wall force that relaxes away under a held squeeze (one Prony term
+    fitted to polypropylene's power-law relaxation E ∝ t^-0.08 over 0.2–20 s; docs/simulation.md)."""
+    relaxation_time_s: float = 2.0
+    """τ of that relaxation (the log-midpoint of the fitted span)."""
     table_friction: float = 0.4
     """Cup bottom on the table (polypropylene on a laminate table top)."""
     body_bgr: tuple[int, int, int] = (236, 224, 206)
@@ -96,6 +104,8 @@ class CupModel:
         require(self.damage_ref_s > 0, "damage_ref_s", "must be > 0")
         require(self.damage_exponent >= 1, "damage_exponent", "must be >= 1")
         require(0 < self.buckled_stiffness_factor <= 1, "buckled_stiffness_factor", "must be in (0, 1]")
+        require(0 <= self.relaxation_fraction < 1, "relaxation_fraction", "must be in [0, 1)")
+        require(self.relaxation_time_s > 0, "relaxation_time_s", "must be > 0")
         require(self.table_friction > 0, "table_friction", "must be > 0")
         require(0.0 < self.opacity <= 1.0, "opacity", "must be in (0, 1]")
 

@@ -33,6 +33,7 @@ from controller.hardware.interfaces import (
 )
 from controller.sim.contact import FingerContact, PadConfig
 from controller.sim.tactile_render import ContactState, GelRenderer, RendererConfig
+from controller.sim.timing import IDEAL_TIMING, StreamTiming
 from controller.types import Frame
 
 if TYPE_CHECKING:
@@ -80,6 +81,7 @@ class SimFollowerArm(_Connectable):
         self.joint_limits = joint_limits
         self.gripper_limits = gripper_limits
         self._feedback_period_s = 1.0 / feedback_hz
+        self._gripper_sample: tuple[int, float, float] | None = None
         self._enabled = False
         self._estopped = False
 
@@ -144,9 +146,15 @@ class SimFollowerArm(_Connectable):
             world = self._station.world
             q = world.arm.q
             joints = tuple(round(v / _PIPER_JOINT_RES_RAD) * _PIPER_JOINT_RES_RAD for v in q)
-            opening = world.gripper.measured_opening_mm()
-            effort = world.gripper.measured_effort_nm(world.squeeze_force_n)
-            t = math.floor(world.t_s / self._feedback_period_s + 1e-9) * self._feedback_period_s
+            sample = math.floor(world.t_s / self._feedback_period_s + 1e-9)
+            t = sample * self._feedback_period_s
+            # One noisy gripper reading per feedback frame, however often it is read: the noise
+            # stream then depends on time only, not on how many readers the mode has.
+            if self._gripper_sample is None or self._gripper_sample[0] != sample:
+                opening = world.gripper.measured_opening_mm()
+                effort = world.gripper.measured_effort_nm(world.squeeze_force_n)
+                self._gripper_sample = (sample, opening, effort)
+            _, opening, effort = self._gripper_sample
         return FollowerState(joints, opening, effort, self._enabled, self._estopped, t)
 
 
@@ -190,6 +198,8 @@ RenderAhead = Callable[[Any, int], Callable[[], np.ndarray]]
 """``submit(payload, seq)`` starts rendering a frame elsewhere and returns ``result()``."""
 
 
+
+
 class FrameStream(_Connectable):
     """Frames exposed at ``phase_s + k / fps``, arriving ``latency_s`` later, rendered on first read.
 
@@ -206,18 +216,26 @@ class FrameStream(_Connectable):
         phase_s: float,
         render: Callable[[Any, int], np.ndarray],
         capture: Callable[[], Any],
+        timing: StreamTiming = IDEAL_TIMING,
+        rng: np.random.Generator | None = None,
     ) -> None:
         super().__init__(name)
+        timing.validate()
         self._station = station
         self.period_s = 1.0 / fps
         self.latency_s = latency_s
+        self.timing = timing
+        self._rng = rng if rng is not None else np.random.default_rng(0)
+        self._last_arrival_s = -math.inf
+        self.dropped = 0
         self.phase_s = phase_s
         self._render = render
         self._capture = capture
         self._next_index = 0
         self.next_capture_s = phase_s
         """Exposure time of the next frame (kept as a plain attribute: checked after every physics step)."""
-        self._pending: deque[_Exposure] = deque(maxlen=max(4, math.ceil(latency_s * fps) + 3))
+        reach_s = latency_s + 10.0 * timing.jitter_mean_s
+        self._pending: deque[_Exposure] = deque(maxlen=max(4, math.ceil(reach_s * fps) + 3))
         self._render_lock = threading.Lock()
         self._render_ahead: RenderAhead | None = None
         self.rendered = 0
@@ -228,9 +246,22 @@ class FrameStream(_Connectable):
 
     def expose(self, now_s: float) -> None:
         """Called by the station after each physics step: take every exposure that is due."""
+        timing = self.timing
         while self.next_capture_s <= now_s + 1e-12:
             t = self.next_capture_s
-            exposure = _Exposure(self._next_index, t, t + self.latency_s, self._capture())
+            arrival = t + self.latency_s
+            if timing.jitter_mean_s > 0.0 or timing.drop_probability > 0.0:
+                # Two draws per frame whatever happens, so the stream's draws never depend on drops.
+                extra, lost = self._rng.exponential(timing.jitter_mean_s or 1.0), self._rng.random()
+                arrival += extra if timing.jitter_mean_s > 0.0 else 0.0
+                if lost < timing.drop_probability:
+                    self.dropped += 1
+                    self._next_index += 1
+                    self.next_capture_s = self.phase_s + self._next_index * self.period_s
+                    continue
+            arrival = max(arrival, self._last_arrival_s)
+            self._last_arrival_s = arrival
+            exposure = _Exposure(self._next_index, t, arrival, self._capture())
             if self._render_ahead is not None:
                 exposure.result = self._render_ahead(exposure.payload, exposure.seq)
             self._pending.append(exposure)

@@ -27,12 +27,11 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 
-import numpy as np
-
 from controller.config_loader import require, validate_tree
 from controller.hardware.interfaces import FollowerState, LeaderState
 from controller.loop import ControlLoop, LoopConfig, StepRecord
 from controller.reflex import ReflexConfig, ReflexController, ReflexThresholds
+from controller.sim.cup import CupModel
 from controller.sim.operators import CARRY_PHASES, OperatorConfig, OperatorView, Phase, ScriptedOperator
 from controller.sim.outcome import (
     EpisodeOutcome,
@@ -42,7 +41,8 @@ from controller.sim.outcome import (
     tactile_regime,
 )
 from controller.sim.render_process import RenderProcess
-from controller.sim.scenario import sample_scenario
+from controller.sim.scenario import SceneVariation, sample_scenario
+from controller.sim.seeds import Stream, episode_rng
 from controller.sim.station import STREAMS, SimStation, StationHardware
 from controller.sim.world import CupMode
 from controller.station_config import StationConfig
@@ -63,6 +63,11 @@ class EpisodeConfig:
     reflex: ReflexConfig = field(default_factory=ReflexConfig)
     tactile: TactileConfig = field(default_factory=TactileConfig)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
+    variation: SceneVariation = field(default_factory=SceneVariation)
+    cup: CupModel | None = None
+    """Nominal cup instead of ``object_name``'s preset (its ``name`` must still name a preset: the
+    cameras draw that type); None: the preset."""
+    """Cup-to-cup and gel scatter drawn per seed (``SceneVariation.none()`` for the nominal cup)."""
     outcome: OutcomeThresholds = field(default_factory=OutcomeThresholds)
     record_hz: float = 30.0
     control_period_s: float = 0.04
@@ -170,7 +175,9 @@ class EpisodeRunner:
         self.config = config
         self.hardware = hardware or StationHardware(config.station)
         self._wall = wall_clock
-        self.scenario = sample_scenario(config.seed, config.object_name, config.disturbance)
+        self.scenario = sample_scenario(
+            config.seed, config.object_name, config.disturbance, variation=config.variation, cup=config.cup
+        )
         self.station = SimStation(config.station, self.scenario, seed=config.seed, hardware=self.hardware)
         self.result: EpisodeResult | None = None
         self._renderer = renderer
@@ -187,10 +194,14 @@ class EpisodeRunner:
         reuse = self.hardware.calibration is not None
         # Calibration phase: as many non-contact frames as calibration needs (the same span of time
         # whether or not the frames are actually used).
-        span_s = st.tactile_left.phase_s + st.tactile_left.latency_s + needed * st.tactile_left.period_s
-        span_s = max(
-            span_s, st.tactile_right.phase_s + st.tactile_right.latency_s + needed * st.tactile_right.period_s
-        )
+        # A few spare frame periods cover dropped frames and late arrivals (StreamTiming).
+        spare = 4
+
+        def span_of(sensor) -> float:
+            late_s = 10.0 * sensor.timing.jitter_mean_s
+            return sensor.phase_s + sensor.latency_s + late_s + (needed + spare) * sensor.period_s
+
+        span_s = max(span_of(st.tactile_left), span_of(st.tactile_right))
         t = st.now_s
         while t < span_s:
             t = min(span_s, t + 1.0 / 60.0)
@@ -287,15 +298,15 @@ class EpisodeRunner:
             clock=st.clock,
             sleep=lambda _s: None,
         )
-        rng = np.random.default_rng([cfg.seed, 0x0FE7, 1 if cfg.mode is ControlMode.MANUAL else 0])
         operator = ScriptedOperator(
             self.scenario,
             cfg.mode,
             st.config.teleop,
             st.config.joint_limits,
             tuple(initial.joints_rad),
-            rng,
+            episode_rng(cfg.seed, Stream.OPERATOR_PATH),
             cfg.operator,
+            human_rng=episode_rng(cfg.seed, Stream.OPERATOR_NOISE),
         )
         t_start = st.now_s
         frame_dt = 1.0 / cfg.record_hz

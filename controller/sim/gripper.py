@@ -11,6 +11,12 @@ needs a tactile reflex and not an effort setting.
 Effort feedback is the motor's: contact force × lever plus a drive-friction term while moving and
 seeded noise. At 0.25 N of grip it reads ~0.01 N·m, below its noise — the Piper's effort channel
 cannot see a fragile grasp (documented in docs/simulation.md).
+
+Drive imperfections (``docs/simulation.md``, "Gripper"): the servo ignores a position error inside
+its ``deadband_mm``; the fingers sit within ``backlash_mm`` of the drive (a wall pushing back takes
+the play up on the opening side); the zero of this gripper is off by ``zero_error_mm`` (drawn once
+per episode: the zero is re-found at every enable). The encoder reads the *drive*, so the reported
+opening differs from the true finger opening by the zero error and the play.
 """
 
 from __future__ import annotations
@@ -33,6 +39,17 @@ class GripperConfig:
     """Effort the drive reports while moving (gearbox and rail friction)."""
     effort_noise_nm: float = 0.01
     position_noise_mm: float = 0.02
+    deadband_mm: float = 0.02
+    """Position error the servo leaves uncorrected (a few encoder counts of the drive)."""
+    backlash_mm: float = 0.1
+    """Play between the drive and the fingers, on the opening."""
+    zero_error_mm: float = 0.1
+    """± uniform error of the opening's zero, drawn per episode."""
+
+    @classmethod
+    def ideal(cls) -> GripperConfig:
+        """No deadband, play or zero error (for mechanism tests)."""
+        return cls(deadband_mm=0.0, backlash_mm=0.0, zero_error_mm=0.0)
 
     def validate(self) -> None:
         require(self.stroke_mm > 0, "stroke_mm", "must be > 0")
@@ -42,10 +59,17 @@ class GripperConfig:
         require(self.drive_friction_nm >= 0, "drive_friction_nm", "must be >= 0")
         require(self.effort_noise_nm >= 0, "effort_noise_nm", "must be >= 0")
         require(self.position_noise_mm >= 0, "position_noise_mm", "must be >= 0")
+        require(0 <= self.deadband_mm <= 1.0, "deadband_mm", "must be in [0, 1] mm")
+        require(0 <= self.backlash_mm <= 2.0, "backlash_mm", "must be in [0, 2] mm")
+        require(0 <= self.zero_error_mm <= 2.0, "zero_error_mm", "must be in [0, 2] mm")
 
 
 class GripperSim:
-    """Opening state of the two fingers (symmetric about the TCP)."""
+    """Opening of the two fingers (symmetric about the TCP) behind a drive with play.
+
+    ``drive_mm`` is where the servo's drive stands (what the encoder reports); ``opening_mm`` the true
+    distance between the fingers, which the cup feels.
+    """
 
     def __init__(
         self, config: GripperConfig, rng: np.random.Generator, initial_mm: float | None = None
@@ -53,43 +77,71 @@ class GripperSim:
         config.validate()
         self.config = config
         self._rng = rng
-        self.opening_mm = config.stroke_mm if initial_mm is None else initial_mm
+        self.zero_offset_mm = (
+            float(rng.uniform(-config.zero_error_mm, config.zero_error_mm)) if config.zero_error_mm else 0.0
+        )
+        start = config.stroke_mm if initial_mm is None else initial_mm
+        self.drive_mm = start
+        self.opening_mm = self._clamp(start + self.zero_offset_mm + 0.5 * config.backlash_mm)
         self.velocity_mm_s = 0.0
-        self.target_mm = self.opening_mm
+        self.target_mm = self.drive_mm
         self.effort_limit_nm = 1.0
         self.enabled = True
         self.blocked = False
         """The effort limit stopped the fingers on the last step."""
 
+    def _clamp(self, opening_mm: float) -> float:
+        return min(max(opening_mm, 0.0), self.config.stroke_mm)
+
     def command(self, target_mm: float, effort_nm: float) -> None:
         self.target_mm = min(max(target_mm, 0.0), self.config.stroke_mm)
         self.effort_limit_nm = max(0.0, effort_nm)
+
+    def hold_here(self) -> None:
+        """Make the current drive position the target (enable, e-stop)."""
+        self.target_mm = self.drive_mm
 
     @property
     def force_limit_n(self) -> float:
         return self.effort_limit_nm / self.config.effort_lever_m
 
+    def _fingers_for(self, drive_mm: float, loaded: bool) -> float:
+        """Finger opening for a drive position: dragged along at the ends of the play; a wall that
+        pushes back holds the fingers at the opening end of it."""
+        cfg = self.config
+        centre = drive_mm + self.zero_offset_mm
+        half = 0.5 * cfg.backlash_mm
+        if loaded:
+            return self._clamp(centre + half)
+        return self._clamp(min(max(self.opening_mm, centre - half), centre + half))
+
     def step(self, dt_s: float, resisting_force_at) -> None:
         """Advance by ``dt_s``. ``resisting_force_at(opening_mm)`` is the object's push-back at a
-        candidate opening (0 without contact)."""
+        candidate finger opening (0 without contact)."""
         cfg = self.config
         previous = self.opening_mm
         if not self.enabled:
             self.velocity_mm_s = 0.0
             return
-        desired = (self.target_mm - self.opening_mm) / cfg.time_constant_s
+        error = self.target_mm - self.drive_mm
+        if abs(error) <= cfg.deadband_mm:
+            error = 0.0
+        desired = error / cfg.time_constant_s
         v = max(-cfg.max_speed_mm_s, min(cfg.max_speed_mm_s, desired))
-        candidate = self.opening_mm + v * dt_s
+        drive = min(max(self.drive_mm + v * dt_s, -cfg.stroke_mm), 2.0 * cfg.stroke_mm)
         self.blocked = False
-        if v < 0.0 and resisting_force_at(candidate) > self.force_limit_n:
-            candidate = self.opening_mm  # the motor cannot push harder: fingers stop at the wall
+        loaded = resisting_force_at(self._fingers_for(drive, True)) > 0.0
+        fingers = self._fingers_for(drive, loaded)
+        if v < 0.0 and resisting_force_at(fingers) > self.force_limit_n:
+            drive, fingers = self.drive_mm, self.opening_mm  # the motor cannot push harder: it stalls
             self.blocked = True
-        self.opening_mm = min(max(candidate, 0.0), cfg.stroke_mm)
+        self.drive_mm = drive
+        self.opening_mm = fingers
         self.velocity_mm_s = (self.opening_mm - previous) / dt_s
 
     def measured_opening_mm(self) -> float:
         noise = self._rng.normal(0.0, self.config.position_noise_mm) if self.config.position_noise_mm else 0.0
-        return min(max(self.opening_mm + noise, 0.0), self.config.stroke_mm)
+        return min(max(self.drive_mm + noise, 0.0), self.config.stroke_mm)
 
     def measured_effort_nm(self, contact_force_n: float) -> float:
         cfg = self.config

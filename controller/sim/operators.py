@@ -176,7 +176,13 @@ class HumanModelConfig:
     monitor_refractory_s: float = 1.0
     """During the carry, at most one corrective press per this interval."""
     migration_seen_mm: float = 1.5
+    """Migration of the cup in the fingers that a person notices on the video unprompted."""
     tilt_seen_deg: float = 3.0
+    slip_cue_s: float = 1.0
+    """A GUI slip flag makes the operator look closely at the video for this long."""
+    cued_migration_seen_mm: float = 0.75
+    """Migration noticed while looking for it after a slip flag (a cued search finds half the change)."""
+    cued_tilt_seen_deg: float = 1.5
     release_margin_mm: float = 8.0
     """Opening beyond the wall diameter at which the operator sees the cup free."""
 
@@ -192,6 +198,11 @@ class HumanModelConfig:
         require(0 < self.contact_fn < self.high_fn, "high_fn", "must exceed contact_fn > 0")
         require(self.max_corrections >= 0, "max_corrections", "must be >= 0")
         require(self.monitor_refractory_s >= 0, "monitor_refractory_s", "must be >= 0")
+        require(self.slip_cue_s >= 0, "slip_cue_s", "must be >= 0")
+        require(0 < self.cued_migration_seen_mm <= self.migration_seen_mm, "cued_migration_seen_mm",
+                "must be in (0, migration_seen_mm]")
+        require(0 < self.cued_tilt_seen_deg <= self.tilt_seen_deg, "cued_tilt_seen_deg",
+                "must be in (0, tilt_seen_deg]")
         require(self.release_margin_mm > 0, "release_margin_mm", "must be > 0")
 
 
@@ -241,6 +252,8 @@ class HumanButtonModel:
         self._pending: list[tuple[float, int]] = []
         self._seen_migration_mm = 0.0
         self._seen_tilt_deg = 0.0
+        self._monitor_since_s = math.inf
+        self._cued_until_s = -math.inf
         self.presses = 0
 
     # --- perception ------------------------------------------------------------------------------
@@ -294,9 +307,13 @@ class HumanButtonModel:
         self._next_s = now_s + self.reaction_s + self._jitter()
 
     def start_monitor(self, view: OperatorView) -> None:
+        """The lift begins: watch the carry. What the GUI showed before this moment (the grasp on
+        the table) is no longer the question and is not acted on."""
         self.state = "monitor"
         self._seen_migration_mm = view.migration_mm
         self._seen_tilt_deg = view.tilt_deg
+        self._monitor_since_s = view.t_s
+        self._cued_until_s = -math.inf
 
     def update(self, view: OperatorView, buttons: ButtonPanel) -> None:
         """Observe ``view`` and press buttons as the person would at ``view.t_s``."""
@@ -362,18 +379,25 @@ class HumanButtonModel:
         if now - self._last_monitor_press_s < cfg.monitor_refractory_s or self._pending:
             return
         seen = self._seen(now, self.reaction_s + cfg.gui_latency_s)
-        if seen is None:
-            return
+        if seen is None or seen.t_s < self._monitor_since_s:
+            return  # still perceiving the moment before the lift
         act_at = now + self.decision_s + self._jitter()
         if seen.dent_visible:
             self._schedule(act_at, -1)
             self._last_monitor_press_s = act_at
             return
+        # A slip flag is a cue, not an order: the operator looks at the video and closes only when
+        # the cup visibly moves in the fingers (a cued look notices a smaller movement).
+        if seen.slip:
+            self._cued_until_s = seen.t_s + cfg.slip_cue_s
+        cued = seen.t_s <= self._cued_until_s
+        migration_mm = cfg.cued_migration_seen_mm if cued else cfg.migration_seen_mm
+        tilt_deg = cfg.cued_tilt_seen_deg if cued else cfg.tilt_seen_deg
         moved = (
-            seen.migration_mm - self._seen_migration_mm > cfg.migration_seen_mm
-            or seen.tilt_deg - self._seen_tilt_deg > cfg.tilt_seen_deg
+            seen.migration_mm - self._seen_migration_mm > migration_mm
+            or seen.tilt_deg - self._seen_tilt_deg > tilt_deg
         )
-        if seen.slip or moved:
+        if moved:
             self._schedule(act_at, 1)
             self._last_monitor_press_s = act_at
             self._seen_migration_mm = seen.migration_mm
@@ -418,7 +442,11 @@ class ScriptedOperator:
         start_joints_rad: tuple[float, ...],
         rng: np.random.Generator,
         config: OperatorConfig | None = None,
+        human_rng: np.random.Generator | None = None,
     ) -> None:
+        """``rng`` draws the hand's path and timing (the scene: ``Stream.OPERATOR_PATH``, the same in
+        every mode); ``human_rng`` the manual-mode human's noise (``Stream.OPERATOR_NOISE``; default:
+        a stream split off ``rng``)."""
         self.config = config or OperatorConfig()
         self.config.validate()
         self.scenario = scenario
@@ -450,7 +478,9 @@ class ScriptedOperator:
             )
             for _ in range(5)
         ]
-        self.human = HumanButtonModel(cfg.human, rng, opaque_cup=scenario.cup.opacity >= 1.0)
+        if human_rng is None:
+            human_rng = np.random.default_rng(int(rng.integers(2**63)))
+        self.human = HumanButtonModel(cfg.human, human_rng, opaque_cup=scenario.cup.opacity >= 1.0)
         self.phase = Phase.APPROACH
         self._phase_t0 = 0.0
         self._q = tuple(start_joints_rad)

@@ -16,12 +16,13 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
 from controller.config_loader import validate_tree
 from controller.sim.cameras import SceneRenderer
-from controller.sim.cup import CupModel
+from controller.sim.cup import CUPS, CupModel
 from controller.sim.devices import (
     CachedGelRenderer,
     FrameStream,
@@ -32,6 +33,7 @@ from controller.sim.devices import (
 )
 from controller.sim.render_process import RenderProcess
 from controller.sim.scenario import Scenario, sample_scenario
+from controller.sim.seeds import Stream, episode_rng
 from controller.sim.world import SimWorld, WorldSnapshot
 from controller.station_config import StationConfig
 from controller.tactile import SensorCalibration
@@ -86,6 +88,10 @@ class StationHardware:
         key = (mount, cup.name)
         renderer = self._scenes.get(key)
         if renderer is None:
+            # The cameras draw the cup type's nominal geometry: an episode's cup differs from it by
+            # a fraction of a millimetre (CupVariation), under a pixel at 640x480, and a renderer
+            # shared by a session's episodes must not depend on which episode built it.
+            cup = CUPS.get(cup.name, cup)
             sim = self.config.sim
             cfg = sim.front_camera if mount == "front" else sim.wrist_camera
             renderer = SceneRenderer(cfg, mount, cup, seed=self.seed * 131 + (11 if mount == "front" else 12))
@@ -130,17 +136,33 @@ class SimStation:
         self._snapshot_step = -1
         self._snapshot: WorldSnapshot | None = None
 
+        def timing_rng(name: str) -> np.random.Generator:
+            # The episode's own delivery draws (jitter, drops), independent of the mode.
+            return episode_rng(self.seed, Stream.FRAMES, _STREAM_TAGS[name])
+
         def camera(name: str, cfg) -> FrameStream:
             render = self.hardware.stream_renderer(name, cup)
-            return FrameStream(self, name, cfg.fps, cfg.latency_s, cfg.phase_s, render, self._shared_snapshot)
+            return FrameStream(
+                self, name, cfg.fps, cfg.latency_s, cfg.phase_s, render, self._shared_snapshot,
+                cfg.timing, timing_rng(name),
+            )
 
         def tactile(name: str, left: bool, cfg) -> FrameStream:
+            gel = self.scenario.gel_left if left else self.scenario.gel_right
+
             def capture() -> object:
                 contacts = self.world.contacts()
-                return contact_state(contacts[0] if left else contacts[1], pad, mirror=not left)
+                state = contact_state(contacts[0] if left else contacts[1], pad, mirror=not left)
+                if state.in_contact and (gel.gain != 1.0 or gel.drift_per_s != 0.0):
+                    # This gel's response today: the image shows gain(t) x the force (the
+                    # renderer's depth is linear in it by default).
+                    state = replace(state, normal_force_n=state.normal_force_n * gel.gain_at(self.world.t_s))
+                return state
 
             render = self.hardware.stream_renderer(name, cup)
-            stream = FrameStream(self, name, cfg.fps, cfg.latency_s, cfg.phase_s, render, capture)
+            stream = FrameStream(
+                self, name, cfg.fps, cfg.latency_s, cfg.phase_s, render, capture, cfg.timing, timing_rng(name)
+            )
             # exposed for cache statistics
             stream.gel = self.hardware.tactile_left if left else self.hardware.tactile_right  # type: ignore[attr-defined]
             return stream

@@ -18,8 +18,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
-import numpy as np
-
 from controller.config_loader import require
 from controller.sim.arm import ArmConfig, ArmSim
 from controller.sim.contact import (
@@ -29,12 +27,14 @@ from controller.sim.contact import (
     PadConfig,
     contact_valid,
     finger_contacts,
+    static_contact_force_n,
     step_grasp,
 )
 from controller.sim.cup import GRAVITY_M_S2, DamageState
 from controller.sim.gripper import GripperConfig, GripperSim
 from controller.sim.kinematics import tcp_fast
 from controller.sim.scenario import Disturbance, Scenario
+from controller.sim.seeds import Stream, episode_rng
 
 _NO_CONTACT = FingerContact.none()
 
@@ -157,9 +157,9 @@ class SimWorld:
         self.pad.validate()
         self.dt_s = 1.0 / self.config.physics_hz
         self.steps = 0
-        self._rng = np.random.default_rng([seed, 0xA11])
+        self._rng = episode_rng(seed, Stream.WORLD)
         self.arm = ArmSim(self.config.arm, initial_joints_rad)
-        self.gripper = GripperSim(self.config.gripper, np.random.default_rng([seed, 0x6219]))
+        self.gripper = GripperSim(self.config.gripper, episode_rng(seed, Stream.GRIPPER))
         self.damage = DamageState()
         self.track = CupTrack()
         self.mode = CupMode.ON_TABLE
@@ -208,11 +208,11 @@ class SimWorld:
         self.gripper.enabled = enabled
         if enabled:
             self.arm.target = list(self.arm.q)
-            self.gripper.target_mm = self.gripper.opening_mm
+            self.gripper.hold_here()
 
     def emergency_stop(self) -> None:
         self.arm.stop()
-        self.gripper.target_mm = self.gripper.opening_mm
+        self.gripper.hold_here()
         self.set_enabled(False)
 
     def start_disturbance(self, at_t_s: float | None = None) -> None:
@@ -317,7 +317,7 @@ class SimWorld:
     def _resisting_force_at(self, opening_mm: float) -> float:
         if self.mode is CupMode.GRASPED and self.grasp is not None:
             squeeze = self.cup.diameter_at(self.grasp.grasp_height_m()) - opening_mm * 1e-3
-            return self.cup.elastic_force_n(squeeze, self.damage.irreversible)
+            return static_contact_force_n(self.cup, self.pad, squeeze, self.damage.irreversible)
         return self._table_push_n
 
     def _update_disturbance(self) -> None:
@@ -414,12 +414,18 @@ class SimWorld:
         assert grasp is not None
         cup, dt = self.cup, self.dt_s
         r = self._tcp_rot
-        touching = self._lowest_point_z() <= 1e-4
         a = self._acc
         m = cup.mass_kg
         fw = [-m * a[0], -m * a[1], m * (-GRAVITY_M_S2 - a[2])]
-        if touching and fw[2] < 0.0:
-            fw[2] = 0.0  # the table carries the weight (and any downward inertia)
+        # Compliant hand-off: the gels' shear compliance is in series with the table. With the cup's
+        # bottom a height z above the table (z < 0: the grasp pose pressed into it), the gels carry
+        # k_t z of the downward load and the table the rest, so the weight moves between table and
+        # pads over a rise of W / k_t (≈ 43 µm) instead of in one step.
+        k_t = 2.0 * self.pad.shear_stiffness_n_per_m
+        low_z = self._lowest_point_z()
+        support = max(0.0, -fw[2] - k_t * low_z) if fw[2] < 0.0 or low_z < 0.0 else 0.0
+        touching = support > 0.0
+        fw[2] += support
         f_t = _mat_t_vec(r, fw)
         ux, uz = grasp.axis()
         com_x = grasp.px + cup.com_height_m * ux
@@ -452,7 +458,9 @@ class SimWorld:
         self._world_cup_pose(grasp)
         gripping = grasp.force_left_n > 0.0 or grasp.force_right_n > 0.0
 
-        # Table: a position constraint (the cup cannot sink into it; a tilted cup is set upright).
+        # Table: a sticking grasp pressed onto it deflects the gels (the compliant load above); a
+        # sliding one is stopped by it, the gels left deflected by the kinetic friction. A tilted cup
+        # is set upright against it.
         pen = -self._lowest_point_z()
         if pen > 0.0:
             v = (r[6], r[7], r[8])  # world z in the TCP frame (third row of R)
@@ -461,12 +469,21 @@ class SimWorld:
                 self._rotate_grasp(grasp, psi_up - grasp.psi)
                 self._world_cup_pose(grasp)
                 pen = -self._lowest_point_z()
-            if pen > 0.0:
-                grasp.px += v[0] * pen
-                grasp.pz += v[2] * pen
-            # Sliding is stopped by the table: only motion along the table remains.
-            grasp.vx = grasp.vz = grasp.omega = 0.0
-            self._world_cup_pose(grasp)
+            n_sum = grasp.force_left_n + grasp.force_right_n
+            kinetic_pen = cup.mu_kinetic * n_sum / k_t
+            static_pen = cup.mu_static * n_sum / k_t
+            if not grasp.sticking or pen > static_pen:
+                if grasp.sticking:
+                    self.track.slip_events += 1  # pressed past the static limit within one step
+                excess = pen - min(kinetic_pen, pen)
+                grasp.slip_distance_m += excess
+                grasp.px += v[0] * excess
+                grasp.pz += v[2] * excess
+                # Sliding is stopped by the table; what is left of the load (the kinetic level) is
+                # inside the static limit, so the contact sticks again.
+                grasp.vx = grasp.vz = grasp.omega = 0.0
+                grasp.sticking = True
+                self._world_cup_pose(grasp)
             touching = True
 
         self._track_grasp(grasp, touching, gripping)
