@@ -1,21 +1,23 @@
-"""Acceptance numbers of the simulated station (issue: "The simulated station and the hardware
-interfaces"), computed, not asserted — the fast pytest versions live in tests/test_sim_episode.py.
+"""Observed outcome mix of the simulated station — observations, not targets (issue 14): nothing in
+the simulator is tuned toward them, and no run passes or fails on them.
 
-* reflex mode, nominal plastic cup, 50 seeded episodes: share stable (target >= 95 %) and the number
-  with irreversible deformation (target 0);
-* manual mode, default human model, 100 seeded episodes: the outcome mix (target: stable between 30 %
-  and 70 %, the rest loose / drop / deformed) and how much of the contact-qualified time the stable
-  episodes spend near the reflex's stable-hold level (teacher band 2.41 ± 0.7 on F_n,min), against the
-  reflex episodes;
+* reflex and manual mode on the same seeds (paired scenes, ``controller.sim.seeds``), nominal plastic
+  cup: the stable / loose / drop mix with 95 % Wilson intervals, irreversible deformation and visible
+  dents, how much of the contact-qualified time the stable episodes spend near the reflex's
+  stable-hold level (teacher band 2.41 ± 0.7 on F_n,min), and the paired discordant seeds;
 * optional extra conditions (``--extra N``): paper cup (OOD) and the Experiment 3 stick push, both
-  modes, N episodes each.
+  modes, N episodes each (paired too).
+
+The paper's figures printed beside them are of *trained policies* evaluated on the real robot (App.
+"Contact-screened manual data"); the simulator's are of *collection* by the reflex and by the human
+model. They are context, not a target.
 
 The RGB cameras are not read here (``render_images=False``): they are rendered lazily and nothing in
 the physics, the tactile pipeline or the controller depends on them, so the outcomes are identical;
 the tactile images are always rendered and processed. benchmarks/bench_sim.py measures speed with all
 four streams.
 
-Usage: python benchmarks/acceptance_sim.py [--reflex 50] [--manual 100] [--extra 0] [--json OUT]
+Usage: python benchmarks/acceptance_sim.py [--episodes 50] [--extra 0] [--seed 0] [--json OUT]
 """
 
 from __future__ import annotations
@@ -29,6 +31,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from statsmodels.stats.proportion import proportion_confint
+
+from benchmarks.machine_reference import measure_reference
 from controller.collect import summarize
 from controller.sim.episode import EpisodeConfig, EpisodeResult, EpisodeRunner
 from controller.types import ControlMode
@@ -80,6 +85,23 @@ def _near_stats(results: list[EpisodeResult]) -> dict[str, float | None]:
     }
 
 
+def _wilson(k: int, n: int) -> str:
+    lo, hi = proportion_confint(k, n, alpha=0.05, method="wilson")
+    return f"{k}/{n} ({100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}])"
+
+
+def _paired(reflex: list[EpisodeResult], manual: list[EpisodeResult]) -> dict[str, int]:
+    """Seeds where exactly one mode was stable (the discordant pairs of a paired comparison)."""
+    by_seed = {r.seed: r for r in manual}
+    pairs = [(r, by_seed[r.seed]) for r in reflex if r.seed in by_seed]
+    stable = [(a.outcome.label.value == "stable", b.outcome.label.value == "stable") for a, b in pairs]
+    only_reflex = sum(a and not b for a, b in stable)
+    only_manual = sum(b and not a for a, b in stable)
+    print(f"  paired seeds: {len(pairs)}; stable only with the reflex {only_reflex}, "
+          f"only manual {only_manual}")
+    return {"pairs": len(pairs), "stable_only_reflex": only_reflex, "stable_only_manual": only_manual}
+
+
 def report(name: str, results: list[EpisodeResult]) -> dict[str, object]:
     summary = summarize(results)
     stable = [r for r in results if r.outcome.label.value == "stable"]
@@ -97,11 +119,15 @@ def report(name: str, results: list[EpisodeResult]) -> dict[str, object]:
     c = summary["counts"]
     n = summary["episodes"]
     print(
-        f"{name}: stable {c['stable']}/{n} ({100 * c['stable'] / n:.0f} %), loose {c['loose']}, "
-        f"drop {c['drop']}, "
+        f"{name}: stable {_wilson(c['stable'], n)}, loose {_wilson(c['loose'], n)}, "
+        f"drop {_wilson(c['drop'], n)}; "
         f"irreversible deformation {summary['irreversible_deformation']}, visible dent "
         f"{summary['visible_deformation']}, retained {summary['retained']}/{n}"
     )
+    block["wilson_95"] = {
+        label: [round(v, 4) for v in proportion_confint(c[label], n, alpha=0.05, method="wilson")]
+        for label in ("stable", "loose", "drop")
+    }
     ns = block["near_teacher_stable"]
     if ns["mean_near_fraction_of_cq"] is not None:
         print(
@@ -117,43 +143,38 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--reflex", type=int, default=50)
-    parser.add_argument("--manual", type=int, default=100)
+    parser.add_argument("--episodes", type=int, default=50, help="paired seeds per mode")
     parser.add_argument("--extra", type=int, default=0, help="episodes per extra condition (paper cup, push)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
+    reference = measure_reference()
+    print(reference.line(), flush=True)
     started = time.perf_counter()
     hardware = None
-    out: dict[str, object] = {}
-    reflex, hardware = run_many(ControlMode.REFLEX, args.reflex, args.seed, hardware)
-    manual, hardware = run_many(ControlMode.MANUAL, args.manual, args.seed, hardware)
+    out: dict[str, object] = {"machine_reference": reference.as_dict()}
+    reflex, hardware = run_many(ControlMode.REFLEX, args.episodes, args.seed, hardware)
+    manual, hardware = run_many(ControlMode.MANUAL, args.episodes, args.seed, hardware)
     print()
     out["reflex_nominal"] = report("reflex, nominal", reflex)
     out["manual_nominal"] = report("manual, nominal", manual)
-    n_reflex = len(reflex)
-    stable_share = sum(r.outcome.label.value == "stable" for r in reflex) / n_reflex if n_reflex else 0.0
-    deformed = sum(r.outcome.deformed for r in reflex)
-    manual_stable = sum(r.outcome.label.value == "stable" for r in manual) / len(manual) if manual else 0.0
-    rs = out["reflex_nominal"]["near_teacher_stable"]["mean_near_fraction_of_cq"]  # type: ignore[index]
-    ms = out["manual_nominal"]["near_teacher_stable"]["mean_near_fraction_of_cq"]  # type: ignore[index]
-    checks = {
-        "reflex_stable_ge_95pct": stable_share >= 0.95,
-        "reflex_zero_irreversible": deformed == 0,
-        "manual_stable_30_to_70pct": 0.30 <= manual_stable <= 0.70,
-        "manual_stable_less_near_teacher": (rs is not None and ms is not None and ms < 0.75 * rs),
-    }
-    out["checks"] = checks
+    out["paired_nominal"] = _paired(reflex, manual)
+    print(
+        "  paper, for context (trained ACT policies on the real robot, App. contact-screened table): "
+        "reflex-data 19/20 stable, CQ near teacher 68.7 %; manual-data 6/20, 24.6 %"
+    )
     if args.extra > 0:
         print()
-        for mode in (ControlMode.REFLEX, ControlMode.MANUAL):
-            paper, hardware = run_many(mode, args.extra, args.seed + 1000, hardware, "paper_cup")
-            out[f"{mode.value}_paper_cup"] = report(f"{mode.value}, paper cup (OOD)", paper)
-            pushed, hardware = run_many(mode, args.extra, args.seed + 2000, hardware, disturbance=True)
-            out[f"{mode.value}_disturbance"] = report(f"{mode.value}, lateral push (Exp. 3)", pushed)
+        for condition, kwargs, offset in (("paper cup (OOD)", {"object_name": "paper_cup"}, 1000),
+                                          ("lateral push (Exp. 3)", {"disturbance": True}, 2000)):
+            runs = {}
+            for mode in (ControlMode.REFLEX, ControlMode.MANUAL):
+                runs[mode], hardware = run_many(mode, args.extra, args.seed + offset, hardware, **kwargs)
+                key = f"{mode.value}_{'paper_cup' if 'object_name' in kwargs else 'disturbance'}"
+                out[key] = report(f"{mode.value}, {condition}", runs[mode])
+            _paired(runs[ControlMode.REFLEX], runs[ControlMode.MANUAL])
     print()
-    for name, ok in checks.items():
-        print(f"  [{'ok' if ok else 'MISS'}] {name}")
+    print(measure_reference().line())
     print(f"total wall time {time.perf_counter() - started:.0f} s")
     if args.json is not None:
         args.json.write_text(json.dumps(out, indent=2) + "\n")

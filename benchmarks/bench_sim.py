@@ -15,6 +15,9 @@ Each is measured three ways in the same process: images drawn in this process, a
 drawn in a render process (``controller.sim.render_process``, what ``collect`` uses), and only the two
 RGB cameras drawn there.
 
+Prints the machine reference (``benchmarks/machine_reference.py``) before and after: compare factors
+from different days as ratios to it.
+
 Usage: python benchmarks/bench_sim.py [--mode reflex|manual] [--seed S] [--repeat N] [--cv-threads N]
 The best of ``--repeat`` runs is reported (the machine is shared; the minimum is the least disturbed).
 OpenCV runs single-threaded by default, as the station does (``--cv-threads 0`` keeps OpenCV's pool):
@@ -31,6 +34,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.machine_reference import measure_reference
 from controller.sim.episode import EpisodeConfig, EpisodeRunner
 from controller.sim.render_process import ALL_STREAMS, CAMERAS_ONLY, RenderProcess
 from controller.sim.station import SimStation, StationHardware
@@ -162,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
 
         cv2.setNumThreads(args.cv_threads)
     mode = ControlMode(args.mode)
+    print(measure_reference().line(), flush=True)
     hardware = StationHardware()
     with (RenderProcess(hardware.config, ALL_STREAMS) as all_streams,
           RenderProcess(hardware.config, CAMERAS_ONLY) as cameras):
@@ -184,6 +189,7 @@ def main(argv: list[str] | None = None) -> int:
                     best_sim = (sim_wall, frames, span, sim_cpu)
             assert best_loop is not None and best_sim is not None
             report(label, args.mode, args.seed, best_loop, best_sim)
+    print(measure_reference().line())
     return 0
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 
 import pytest
 
@@ -21,6 +22,7 @@ from controller.hardware import (
     TactileSensor,
 )
 from controller.sim.station import SimStation
+from controller.sim.timing import IDEAL_TIMING
 from controller.station_config import Backend, StationConfig, load_station_config
 
 SAFE = (0.0, 1.2, -1.1, 0.0, 0.9, 0.0)
@@ -137,7 +139,11 @@ def test_out_of_range_targets_are_refused_not_clamped(station):
     assert abs(state.gripper_opening_mm - 50.0) < 0.2
 
 
-def test_frames_arrive_at_rate_with_latency_and_sequence(station):
+def test_frames_arrive_at_rate_with_latency_and_sequence():
+    # Ideal delivery here (fixed latency, no drops); jitter and drops: tests/test_sim_fidelity.py.
+    sim = StationConfig().sim
+    sim = replace(sim, front_camera=replace(sim.front_camera, timing=IDEAL_TIMING))
+    station = SimStation(replace(StationConfig(), sim=sim), seed=3)
     station.connect_all()
     cam = station.front_camera
     assert cam.latest_frame() is None  # nothing has arrived yet

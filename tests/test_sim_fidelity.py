@@ -111,7 +111,7 @@ def test_table_hand_off_moves_the_weight_with_the_hand_not_in_one_step():
     rig = _HandOff()
     world = rig.world
     assert world.mode is CupMode.GRASPED and world.grasp is not None
-    flags, shear = rig.segment(rig.h + 0.06, 0.9)  # the operator's lift: 5-8 cm in 0.7-1.1 s
+    _, shear = rig.segment(rig.h + 0.06, 0.9)  # the operator's lift: 5-8 cm in 0.7-1.1 s
     assert world.track.lifted and world.track.slip_events == 0  # the cup stuck throughout
     # Hanging, each gel carries half the weight: (m g / 2) / k_shear = 43 µm ≈ 0.57 px.
     hanging_px = 0.5 * world.cup.weight_n / PAD.shear_stiffness_n_per_m / PAD.metres_per_px
@@ -355,7 +355,8 @@ def test_cup_and_gel_scatter_within_the_stated_ranges():
     assert max(seen) - min(seen) > 0.05  # it does vary
     assert sample_scenario(3).cup == sample_scenario(3).cup
     assert sample_scenario(3, variation=SceneVariation.none()).cup == base
-    assert replace(CupVariation(), thickness_rel=0.0).draw(base, 3).stiffness_n_per_m == base.stiffness_n_per_m
+    unthick = replace(CupVariation(), thickness_rel=0.0).draw(base, 3)
+    assert unthick.stiffness_n_per_m == base.stiffness_n_per_m
     gel = GelState(gain=1.04, drift_per_s=0.02 / 60.0)
     assert gel.gain_at(30.0) == pytest.approx(1.04 * 1.01)
     scene = sample_scenario(5)
