@@ -404,3 +404,36 @@ def test_human_closes_on_a_slip_flag_only_with_visible_motion_and_forgets_pre_li
             human.start_monitor(view)
         human.update(view, panel)
     assert human.presses == 0
+
+
+# --- under-grip failure under the push ------------------------------------------------------------------
+
+
+def _carry_with_push(squeeze_mm: float, peak_n: float) -> SimWorld:
+    from controller.sim.scenario import Disturbance
+
+    scenario = replace(sample_scenario(2, variation=SceneVariation.none()),
+                       disturbance=Disturbance(0.1, peak_n, 0.3, 0.0, 0.0))
+    rig = _HandOff.__new__(_HandOff)
+    rig.world = SimWorld(scenario, seed=2)
+    rig.limits, rig.pitch, rig.q = JointLimits(), math.radians(15.0), list(rig.world.arm.q)
+    rig.h, rig.cx, rig.cy = 0.045, scenario.cup_x_m, scenario.cup_y_m
+    world = rig.world
+    rig._move_to(rig.cx, rig.cy, rig.h + 0.07, 2.0)
+    rig._move_to(rig.cx, rig.cy, rig.h, 1.5)
+    world.command_gripper(1e3 * scenario.cup.diameter_at(rig.h) - squeeze_mm, 1.0)
+    world.advance_to(world.t_s + 1.0)
+    rig._move_to(rig.cx, rig.cy, rig.h + 0.06, 1.0)
+    world.start_disturbance()  # the stick pushes along +x (azimuth 0) 0.1 s later
+    rig._move_to(rig.cx, rig.cy, rig.h + 0.06, 1.0)
+    return world
+
+
+def test_a_light_grasp_loses_the_cup_to_the_push_a_firm_one_keeps_it():
+    # 0.25 N sideways against two-finger friction 2 μs N: at 1 mm of squeeze (≈ 0.07 N, capacity
+    # ≈ 0.1 N) the push wins; at 5 mm (≈ 0.43 N, capacity ≈ 0.6 N) the grasp holds it.
+    light = _carry_with_push(1.0, 0.25)
+    assert light.track.slip_events >= 1
+    assert light.track.max_slide_m > 0.003 or light.mode is not CupMode.GRASPED
+    firm = _carry_with_push(5.0, 0.25)
+    assert firm.mode is CupMode.GRASPED and firm.track.max_slide_m < 0.001

@@ -29,8 +29,10 @@ them, or rotates it about the closing axis. Leaving the pads (the grasp line abo
 beyond the pad edge, or a tilt past ``max_tilt_rad``) is a drop.
 
 The dynamics neglect the coupling between the cup's translation and rotation through its centre of
-mass offset (the cup is 3.5 g; the coupling changes slip onset by a few per cent) and treat the table
-as a position constraint, which is stable at any step size.
+mass offset (the cup is 3.5 g; the coupling changes slip onset by a few per cent). The table
+(``controller.sim.world``) loads the cup through the gels' shear compliance and stops a sliding cup
+as a position constraint. The wall's relaxation branch is reset when the fingers let go (its
+recovery is not modelled).
 """
 
 from __future__ import annotations

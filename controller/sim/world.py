@@ -423,7 +423,7 @@ class SimWorld:
         # pads over a rise of W / k_t (≈ 43 µm) instead of in one step.
         k_t = 2.0 * self.pad.shear_stiffness_n_per_m
         low_z = self._lowest_point_z()
-        support = max(0.0, -fw[2] - k_t * low_z) if fw[2] < 0.0 or low_z < 0.0 else 0.0
+        support = max(0.0, -fw[2] - k_t * low_z)
         touching = support > 0.0
         fw[2] += support
         f_t = _mat_t_vec(r, fw)
