@@ -13,7 +13,7 @@ same seeds (0..N-1), so cells are paired comparisons of the same scenes. Swept (
 For each cell and mode it prints the share of stable / loose / drop episodes with 95 % Wilson
 intervals (statsmodels ``proportion_confint(method="wilson")``) and the machine reference.
 
-Usage: python benchmarks/sim_sensitivity.py [--episodes 16] [--workers 2] [--json OUT]
+Usage: python benchmarks/sim_sensitivity.py [--episodes 8] [--workers 2] [--json OUT]
 """
 
 from __future__ import annotations
@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--episodes", type=int, default=16, help="episodes (seeds 0..N-1) per cell")
+    parser.add_argument("--episodes", type=int, default=8, help="episodes (seeds 0..N-1) per cell")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -128,24 +128,25 @@ def main(argv: list[str] | None = None) -> int:
     print(measure_reference().line(), flush=True)
     started = time.perf_counter()
     cells = _cells()
-    with Pool(args.workers) as pool:
-        rows = pool.map(run_cell, [(c, args.episodes) for c in cells], chunksize=1)
-    print()
+    rows = []
     print("| parameter | value | mode | stable (95 % Wilson) | loose | drop |")
-    print("|---|---|---|---|---|---|")
-    for row in rows:
-        c, n = row["counts"], row["episodes"]
-        value = "default" if row["parameter"] == "default" else f"{row['value']:g}"
-        print(f"| {row['parameter']} | {value} | {row['mode']} | {_share(c['stable'], n)} | "
-              f"{_share(c['loose'], n)} | {_share(c['drop'], n)} |")
+    print("|---|---|---|---|---|---|", flush=True)
+    with Pool(args.workers) as pool:
+        # Each row is printed as its cell finishes (in order), so a cut-short run still reports.
+        for row in pool.imap(run_cell, [(c, args.episodes) for c in cells], chunksize=1):
+            rows.append(row)
+            c, n = row["counts"], row["episodes"]
+            value = "default" if row["parameter"] == "default" else f"{row['value']:g}"
+            print(f"| {row['parameter']} | {value} | {row['mode']} | {_share(c['stable'], n)} | "
+                  f"{_share(c['loose'], n)} | {_share(c['drop'], n)} |", flush=True)
+            if args.json is not None:
+                args.json.write_text(json.dumps(rows, indent=2) + "\n")
     print()
     for row in rows:
         print(f"  {row['parameter']}={row['value']:g} {row['mode']}: reasons {row['reasons']} "
               f"({row['wall_s']} s)")
     print(measure_reference().line())
     print(f"total wall time {time.perf_counter() - started:.0f} s")
-    if args.json is not None:
-        args.json.write_text(json.dumps(rows, indent=2) + "\n")
     return 0
 
 
