@@ -367,11 +367,15 @@ def _solve_wall_squeeze_weighted(
     return x
 
 
-def static_contact_force_n(cup: CupModel, pad: PadConfig, squeeze_m: float, buckled: bool = False) -> float:
-    """Unrelaxed normal force of wall and gels in series at a total squeeze (no damping)."""
+def static_contact_force_n(
+    cup: CupModel, pad: PadConfig, squeeze_m: float, buckled: bool = False, guess_m: float = math.nan
+) -> float:
+    """Unrelaxed normal force of wall and gels in series at a total squeeze (no damping);
+    ``guess_m`` a wall squeeze to start the iterations from (e.g. the grasp's last one)."""
     if squeeze_m <= 0.0:
         return 0.0
-    x = _solve_wall_squeeze_weighted(cup, pad, squeeze_m, 1.0, 0.0, 0.0, 0.0, buckled, squeeze_m)
+    start = squeeze_m if math.isnan(guess_m) else guess_m
+    x = _solve_wall_squeeze_weighted(cup, pad, squeeze_m, 1.0, 0.0, 0.0, 0.0, buckled, start)
     return cup.elastic_force_n(x, buckled)
 
 

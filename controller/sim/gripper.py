@@ -130,9 +130,12 @@ class GripperSim:
         v = max(-cfg.max_speed_mm_s, min(cfg.max_speed_mm_s, desired))
         drive = min(max(self.drive_mm + v * dt_s, -cfg.stroke_mm), 2.0 * cfg.stroke_mm)
         self.blocked = False
-        loaded = resisting_force_at(self._fingers_for(drive, True)) > 0.0
-        fingers = self._fingers_for(drive, loaded)
-        if v < 0.0 and resisting_force_at(fingers) > self.force_limit_n:
+        # One evaluation of the wall: at the opening end of the play (where a wall that reaches the
+        # fingers holds them).
+        at_open_end = self._fingers_for(drive, True)
+        force = resisting_force_at(at_open_end)
+        fingers = at_open_end if force > 0.0 else self._fingers_for(drive, False)
+        if v < 0.0 and force > self.force_limit_n:
             drive, fingers = self.drive_mm, self.opening_mm  # the motor cannot push harder: it stalls
             self.blocked = True
         self.drive_mm = drive

@@ -317,7 +317,9 @@ class SimWorld:
     def _resisting_force_at(self, opening_mm: float) -> float:
         if self.mode is CupMode.GRASPED and self.grasp is not None:
             squeeze = self.cup.diameter_at(self.grasp.grasp_height_m()) - opening_mm * 1e-3
-            return static_contact_force_n(self.cup, self.pad, squeeze, self.damage.irreversible)
+            return static_contact_force_n(
+                self.cup, self.pad, squeeze, self.damage.irreversible, self.grasp.wall_squeeze_m
+            )
         return self._table_push_n
 
     def _update_disturbance(self) -> None:
