@@ -42,6 +42,7 @@ from controller.sim.episode import operator_view
 from controller.sim.operators import OperatorConfig, ScriptedOperator
 from controller.sim.outcome import judge_outcome
 from controller.sim.scenario import sample_scenario
+from controller.sim.seeds import Stream, episode_rng
 from controller.sim.station import RealtimeDriver, SimStation, StationHardware
 from controller.sim.world import CupMode
 from controller.station_config import StationConfig
@@ -693,17 +694,17 @@ class StationRuntime:
                 assert rig is not None
             self.arm()
             state = rig.station.follower.read_state()
-            rng = np.random.default_rng(
-                [rig.seed, 0x0FE7, 1 if self._mode is ControlMode.MANUAL else 0, self._scripted_runs]
-            )
+            # The hand's path from the scene's stream (the same in both modes), the human's noise
+            # from its own (controller.sim.seeds).
             self._scripted = ScriptedOperator(
                 rig.scenario,
                 self._mode,
                 self.config.station.teleop,
                 self.config.station.joint_limits,
                 tuple(state.joints_rad),
-                rng,
+                episode_rng(rig.seed, Stream.OPERATOR_PATH, self._scripted_runs),
                 self.config.operator,
+                human_rng=episode_rng(rig.seed, Stream.OPERATOR_NOISE, self._scripted_runs),
             )
             self._scripted_runs += 1
             self._scripted_record = record
