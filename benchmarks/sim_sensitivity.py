@@ -8,12 +8,14 @@ same seeds (0..N-1), so cells are paired comparisons of the same scenes. Swept (
 * the F_n gain: the tactile renderer's indentation-to-image gain ``indent_depth_per_n`` (× 0.5,
   × 1, × 1.5; the mechanics are not changed, only what the sensor shows per newton);
 * the gel's shear stiffness (200, 400, 800 N/m per patch);
-* the slip floor ``slip_min_change_px`` of the tactile pipeline (0.15, 0.3, 0.6 px).
+* the slip floor ``slip_min_change_px`` of the tactile pipeline (0.15, 0.3, 0.6 px);
+* the gel's normal stiffness in series with the wall (417 N/m, the renderer's dimple; 1500 N/m, a
+  bonded-layer estimate: docs/simulation.md).
 
 For each cell and mode it prints the share of stable / loose / drop episodes with 95 % Wilson
 intervals (statsmodels ``proportion_confint(method="wilson")``) and the machine reference.
 
-Usage: python benchmarks/sim_sensitivity.py [--episodes 8] [--workers 2] [--json OUT]
+Usage: python benchmarks/sim_sensitivity.py [--episodes 8] [--workers 2] [--only PARAM] [--json OUT]
 """
 
 from __future__ import annotations
@@ -58,6 +60,7 @@ def _cells() -> list[Cell]:
         "fn_gain": (0.5, 1.5),
         "gel_shear_n_per_m": (200.0, 800.0),
         "slip_floor_px": (0.15, 0.6),
+        "gel_normal_n_per_m": (1500.0,),
     }
     for name, values in sweeps.items():
         cells += [Cell(name, v, m) for v in values for m in ("reflex", "manual")]
@@ -89,6 +92,10 @@ def _config(cell: Cell, seed: int) -> EpisodeConfig:
             world, pad=replace(world.pad, shear_stiffness_n_per_m=v))))
     elif p == "slip_floor_px":
         tactile = replace(tactile, slip_min_change_px=v)
+    elif p == "gel_normal_n_per_m":
+        world = station.sim.world
+        station = replace(station, sim=replace(station.sim, world=replace(
+            world, pad=replace(world.pad, normal_stiffness_n_per_m=v))))
     return EpisodeConfig(mode=ControlMode(cell.mode), seed=seed, station=station, reflex=reflex,
                          tactile=tactile, cup=cup, render_images=False)
 
@@ -123,11 +130,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=8, help="episodes (seeds 0..N-1) per cell")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--only", default=None, help="sweep only this parameter (e.g. fn_gain)")
     args = parser.parse_args(argv)
     print(f"{dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC, {args.episodes} paired seeds per cell")
     print(measure_reference().line(), flush=True)
     started = time.perf_counter()
-    cells = _cells()
+    cells = [c for c in _cells() if args.only is None or c.parameter == args.only]
     rows = []
     print("| parameter | value | mode | stable (95 % Wilson) | loose | drop |")
     print("|---|---|---|---|---|---|", flush=True)
