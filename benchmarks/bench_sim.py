@@ -96,7 +96,9 @@ def simulator_only(
     if renderer is not None:
         station.render_ahead(renderer)
     streams = station.streams
-    next_read = [s.phase_s + s.latency_s for s in streams]
+    # Read each frame once it has surely arrived (its latency plus ten mean jitters), so every
+    # exposed frame is read and rendered.
+    next_read = [s.phase_s + s.latency_s + 10.0 * s.timing.jitter_mean_s for s in streams]
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
     rendered0 = sum(stream.rendered for stream in streams)
