@@ -295,7 +295,15 @@ def _calibrate_simulated(devices: StationDevices, sides: dict[str, Any], tactile
     needed = tactile.calibration_frames
     collected: dict[str, list[Frame]] = {"left": [], "right": []}
     last = {"left": -1, "right": -1}
-    span_s = max(s.phase_s + s.latency_s + needed * s.period_s for s in sides.values())
+    # A few spare frame periods and a late-arrival margin cover dropped and jittered frames
+    # (controller.sim.timing.StreamTiming).
+    spare = 4
+
+    def span_of(sensor: Any) -> float:
+        late_s = 10.0 * sensor.timing.jitter_mean_s
+        return sensor.phase_s + sensor.latency_s + late_s + (needed + spare) * sensor.period_s
+
+    span_s = max(span_of(s) for s in sides.values())
     t = st.now_s
     while t < span_s:
         t = min(span_s, t + 1.0 / 60.0)

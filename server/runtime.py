@@ -42,6 +42,7 @@ from controller.sim.cup import CUPS
 from controller.sim.episode import operator_view
 from controller.sim.operators import ScriptedOperator
 from controller.sim.outcome import judge_outcome
+from controller.sim.seeds import Stream, episode_rng
 from controller.sim.station import StationHardware
 from controller.sim.world import CupMode
 from controller.teleop import gripper_pct_for, leader_for
@@ -309,8 +310,10 @@ class StationRuntime(RecordingMixin):
             reason = f"control loop stopped: {rig.loop.error!r}"
         elif not rig.loop.running:
             reason = "control loop not running"
-        elif rig.driver.error is not None:
+        elif rig.driver is not None and rig.driver.error is not None:
             reason = f"simulator stopped: {rig.driver.error!r}"
+        elif rig.station.faults.active():
+            reason = f"device fault: {rig.station.faults.summary()}"
         elif not rig.station.follower.connected:
             reason = "follower disconnected"
         else:
@@ -645,17 +648,17 @@ class StationRuntime(RecordingMixin):
             if not self._armed:
                 self.arm()  # never after an e-stop: refused above, only an explicit arm() clears it
             state = rig.station.follower.read_state()
-            rng = np.random.default_rng(
-                [rig.seed, 0x0FE7, 1 if self._mode is ControlMode.MANUAL else 0, self._scripted_runs]
-            )
+            # The hand's path from the scene's stream (the same in both modes), the human's noise
+            # from its own (controller.sim.seeds).
             self._scripted = ScriptedOperator(
                 rig.scenario,
                 self._mode,
                 self.config.station.teleop,
                 self.config.station.joint_limits,
                 tuple(state.joints_rad),
-                rng,
+                episode_rng(rig.seed, Stream.OPERATOR_PATH, self._scripted_runs),
                 self.config.operator,
+                human_rng=episode_rng(rig.seed, Stream.OPERATOR_NOISE, self._scripted_runs),
             )
             self._scripted_runs += 1
             self._scripted_record = record
