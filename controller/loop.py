@@ -194,7 +194,9 @@ class ControlLoop:
 
     All effects are injected: ``clock`` (monotonic seconds), ``sleep``, the latest-value providers
     ``tactile``, ``intent``, ``gripper`` (each must return immediately) and the ``actuate`` sink
-    (must not block). ``run_steps(n)`` runs n unpaced ticks on the caller's thread (tests and the
+    (must not block); ``actuate_arm`` (optional, must not block) receives the arm joint targets a
+    controller output carries in ``arm_joints_rad`` (a policy rollout, ``controller.deploy``).
+    ``run_steps(n)`` runs n unpaced ticks on the caller's thread (tests and the
     faster-than-real-time simulator, which advances its own clock); ``run_paced(n)`` runs n ticks on
     deadlines on the caller's thread, exactly as the loop thread does.
 
@@ -218,6 +220,7 @@ class ControlLoop:
         sleep: Callable[[float], None] = time.sleep,
         log: StepLogWriter | None = None,
         log_meta: dict[str, Any] | None = None,
+        actuate_arm: Callable[[tuple[float, ...]], None] | None = None,
     ) -> None:
         config.validate()
         self.config = config
@@ -226,6 +229,7 @@ class ControlLoop:
         self._intent = intent
         self._gripper = gripper
         self._actuate = actuate
+        self._actuate_arm = actuate_arm
         self._clock = clock
         self._sleep = sleep
         self._log = log
@@ -422,6 +426,9 @@ class ControlLoop:
         gripper = self._gripper()
         out = self._controller.step(metrics, intent, gripper, start_s)
         self._actuate(out.command)
+        arm = getattr(out, "arm_joints_rad", None)
+        if arm is not None and self._actuate_arm is not None:
+            self._actuate_arm(arm)
         compute_s = self._clock() - start_s
 
         if self._prev_start_s is None:

@@ -42,6 +42,11 @@ F_n,min is already above onset) and is refused (``rearm_refused:<reason>``) whil
 Opening the leader alone does not leave FAULT: the fault must be acknowledged. (An open intent that
 arrives on the same step as the bad frame, while still active, releases: opening is never tighter.)
 
+Start / stop input (deployment, paper Algorithm 1). ``OperatorIntent.reflex_request`` overrides the
+leader latch for one step: ``"start"`` latches the intent closed (the reflex arms and closes from where
+the fingers are), ``"stop"`` latches it open (the reflex releases). With a NaN leader opening, as the
+arbiter passes it, the latch then holds until the next request.
+
 Manual mode (``ControlMode.MANUAL``). ``manual_steps`` moves the commanded position by
 ``manual_step_mm`` per press (+ closes, − opens), clamped to the stroke; tactile data is ignored (no
 corrections, no faults). Switching to manual keeps an active grasp where it is (the command is held,
@@ -474,6 +479,10 @@ def reflex_step(config: ReflexConfig, thresholds: ReflexThresholds, memory: Refl
     """Advance the reflex by one control step. Pure: the same arguments always give the same result."""
     dt_s = 0.0 if memory.last_t_s is None else max(0.0, t_s - memory.last_t_s)
     intent_closed = latch_intent(config, memory.intent_closed, intent.leader_gripper_mm)
+    if intent.reflex_request == "start":
+        intent_closed = True
+    elif intent.reflex_request == "stop":
+        intent_closed = False
     rearm_edge = intent.rearm and not memory.rearm_held
     memory = replace(memory, intent_closed=intent_closed, last_t_s=t_s, rearm_held=intent.rearm)
     events: list[str] = []

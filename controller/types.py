@@ -135,13 +135,16 @@ class OperatorIntent:
     In reflex mode only ``leader_gripper_mm`` (the leader's gripper opening) matters: it is reduced
     to a binary close/open intent with hysteresis. In manual mode ``manual_steps`` is the number of
     button presses since the previous step (+ closes, - opens) and the reflex does not act.
-    ``rearm`` acknowledges a fault explicitly.
+    ``rearm`` acknowledges a fault explicitly. ``reflex_request`` is the deployment arbiter's start /
+    stop input (paper Algorithm 1): ``"start"`` latches the close intent, ``"stop"`` the open intent,
+    on top of the leader's hysteresis (the arbiter passes a NaN leader opening, which keeps the latch).
     """
 
     mode: ControlMode
     leader_gripper_mm: float
     manual_steps: int = 0
     rearm: bool = False
+    reflex_request: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
