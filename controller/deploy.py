@@ -112,7 +112,8 @@ class DeployConfig:
     def validate(self) -> None:
         self.arbiter.validate()
         require(self.policy_stale_s > 0, "policy_stale_s", "must be > 0")
-        require(self.gripper_max_mm > self.gripper_min_mm >= 0, "gripper_max_mm", "must be > gripper_min_mm >= 0")
+        require(self.gripper_max_mm > self.gripper_min_mm >= 0, "gripper_max_mm",
+                "must be > gripper_min_mm >= 0")
         require(self.effort_nm > 0, "effort_nm", "must be > 0")
 
 

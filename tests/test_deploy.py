@@ -16,7 +16,14 @@ from controller.arbiter import ArbiterConfig, RuntimeMode
 from controller.deploy import DeployConfig, DeployController, DeployPhase, PolicyAction, PolicyFeed
 from controller.loop import ControlLoop, LoopConfig, LoopError
 from controller.reflex import ReflexConfig, ReflexState, ReflexThresholds
-from controller.types import ControlMode, GripperCommand, GripperState, OperatorIntent, SideMetrics, TactileMetrics
+from controller.types import (
+    ControlMode,
+    GripperCommand,
+    GripperState,
+    OperatorIntent,
+    SideMetrics,
+    TactileMetrics,
+)
 
 CUP_MM = 50.0
 FN_PER_MM = 1.0
@@ -219,7 +226,7 @@ def test_policy_error_latches_a_fault_and_never_tightens() -> None:
     bench.run([70.0, 20.0])
     bench.feed = dataclasses.replace(bench.feed, error="RuntimeError: boom")
     opening = bench.opening_mm
-    record, out = bench.tick()
+    _, out = bench.tick()
     assert out.phase is DeployPhase.FAULT and "deploy_fault:policy_error" in out.events
     assert out.command.position_mm >= opening
     bench.feed = PolicyFeed()  # even a recovered feed does not resume the latched fault
