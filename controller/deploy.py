@@ -112,8 +112,9 @@ class DeployConfig:
     def validate(self) -> None:
         self.arbiter.validate()
         require(self.policy_stale_s > 0, "policy_stale_s", "must be > 0")
-        require(self.gripper_max_mm > self.gripper_min_mm >= 0, "gripper_max_mm",
-                "must be > gripper_min_mm >= 0")
+        require(
+            self.gripper_max_mm > self.gripper_min_mm >= 0, "gripper_max_mm", "must be > gripper_min_mm >= 0"
+        )
         require(self.effort_nm > 0, "effort_nm", "must be > 0")
 
 
@@ -221,38 +222,63 @@ def deploy_step(
             events.append(f"arbiter:{decision.branch.value}")
 
     # --- the reflex, every tick ---------------------------------------------------------------------
-    intent = OperatorIntent(mode=ControlMode.REFLEX, leader_gripper_mm=math.nan, rearm=rearm,
-                            reflex_request=request)
-    reflex_memory, reflex_out = reflex_step(reflex_config, thresholds, reflex_memory, metrics, intent,
-                                            gripper, t_s)
+    intent = OperatorIntent(
+        mode=ControlMode.REFLEX, leader_gripper_mm=math.nan, rearm=rearm, reflex_request=request
+    )
+    reflex_memory, reflex_out = reflex_step(
+        reflex_config, thresholds, reflex_memory, metrics, intent, gripper, t_s
+    )
     events.extend(reflex_out.events)
 
     # --- the gripper command ------------------------------------------------------------------------
-    command_mm, hold_mm = _gripper_command(config, memory, phase, authority, policy_g, gripper_ok,
-                                           new_action, reflex_out, gripper)
+    command_mm, hold_mm = _gripper_command(
+        config, memory, phase, authority, policy_g, gripper_ok, new_action, reflex_out, gripper
+    )
     effort = reflex_out.command.effort_nm if authority == "reflex" else config.effort_nm
     arm = None
     if phase is DeployPhase.RUNNING and new_action:
         assert action is not None
         arm = tuple(float(v) for v in action.joints_rad)
     memory = DeployMemory(
-        phase=phase, arbiter=arb_memory,
+        phase=phase,
+        arbiter=arb_memory,
         last_seq=action.seq if action is not None and phase is DeployPhase.RUNNING else memory.last_seq,
-        authority=authority, branch=branch, command_mm=command_mm, hold_mm=hold_mm, fault=fault,
-        refused=refused, policy_gripper_mm=policy_g,
+        authority=authority,
+        branch=branch,
+        command_mm=command_mm,
+        hold_mm=hold_mm,
+        fault=fault,
+        refused=refused,
+        policy_gripper_mm=policy_g,
     )
     out = DeployOutput(
-        command=GripperCommand(command_mm, effort), arm_joints_rad=arm, state=reflex_out.state.value,
-        action=reflex_out.action.value, events=tuple(events), intent_closed=reflex_out.intent_closed,
-        phase=phase, authority=authority, branch=branch, reflex_request=request,
-        policy_seq=memory.last_seq, policy_gripper_mm=policy_g,
+        command=GripperCommand(command_mm, effort),
+        arm_joints_rad=arm,
+        state=reflex_out.state.value,
+        action=reflex_out.action.value,
+        events=tuple(events),
+        intent_closed=reflex_out.intent_closed,
+        phase=phase,
+        authority=authority,
+        branch=branch,
+        reflex_request=request,
+        policy_seq=memory.last_seq,
+        policy_gripper_mm=policy_g,
     )
     return memory, reflex_memory, out
 
 
-def _gripper_command(config: DeployConfig, memory: DeployMemory, phase: DeployPhase, authority: str,
-                     policy_g: float, gripper_ok: bool, new_action: bool, reflex_out: ReflexOutput,
-                     gripper: GripperState) -> tuple[float, float | None]:
+def _gripper_command(
+    config: DeployConfig,
+    memory: DeployMemory,
+    phase: DeployPhase,
+    authority: str,
+    policy_g: float,
+    gripper_ok: bool,
+    new_action: bool,
+    reflex_out: ReflexOutput,
+    gripper: GripperState,
+) -> tuple[float, float | None]:
     """(command_mm, hold floor) for this tick."""
     previous = memory.command_mm
     if phase is DeployPhase.RUNNING:
@@ -289,9 +315,15 @@ class DeployController:
     ``config``/``thresholds``, so the loop refuses to write a step log for it: a deployment log could
     not be replayed without the policy's action stream."""
 
-    def __init__(self, config: DeployConfig, reflex_config: ReflexConfig, thresholds: ReflexThresholds,
-                 feed: Callable[[], PolicyFeed], enabled: Callable[[], bool],
-                 initial_opening_mm: float = 70.0) -> None:
+    def __init__(
+        self,
+        config: DeployConfig,
+        reflex_config: ReflexConfig,
+        thresholds: ReflexThresholds,
+        feed: Callable[[], PolicyFeed],
+        enabled: Callable[[], bool],
+        initial_opening_mm: float = 70.0,
+    ) -> None:
         config.validate()
         reflex_config.validate()
         self.deploy_config = config
@@ -311,11 +343,21 @@ class DeployController:
     def reflex_memory(self) -> ReflexMemory:
         return self._reflex
 
-    def step(self, metrics: TactileMetrics, intent: OperatorIntent, gripper_state: GripperState,
-             t_s: float) -> DeployOutput:
+    def step(
+        self, metrics: TactileMetrics, intent: OperatorIntent, gripper_state: GripperState, t_s: float
+    ) -> DeployOutput:
         self._memory, self._reflex, out = deploy_step(
-            self.deploy_config, self._memory, self._reflex_config, self._thresholds, self._reflex,
-            metrics, gripper_state, self._feed(), bool(self._enabled()), intent.rearm, t_s,
+            self.deploy_config,
+            self._memory,
+            self._reflex_config,
+            self._thresholds,
+            self._reflex,
+            metrics,
+            gripper_state,
+            self._feed(),
+            bool(self._enabled()),
+            intent.rearm,
+            t_s,
         )
         self.last = out
         return out

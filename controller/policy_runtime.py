@@ -74,8 +74,9 @@ class RolloutSchedule:
 
     def validate(self) -> None:
         require(self.kind in ("ensemble", "chunk"), "kind", "must be 'ensemble' or 'chunk'")
-        require(math.isfinite(self.rate_hz) and 0.5 <= self.rate_hz <= 100.0, "rate_hz",
-                "must be 0.5..100 Hz")
+        require(
+            math.isfinite(self.rate_hz) and 0.5 <= self.rate_hz <= 100.0, "rate_hz", "must be 0.5..100 Hz"
+        )
         require(self.n_action_steps >= 1, "n_action_steps", "must be >= 1")
         require(self.ensemble_m >= 0, "ensemble_m", "must be >= 0")
 
@@ -114,8 +115,9 @@ class TemporalEnsembler:
         return (weights[:, None] * preds).sum(axis=0) / weights.sum()
 
 
-def observation(state: Sequence[float], frames: Mapping[str, Frame | None], camera_keys: Sequence[str],
-                t_rollout_s: float) -> dict[str, np.ndarray]:
+def observation(
+    state: Sequence[float], frames: Mapping[str, Frame | None], camera_keys: Sequence[str], t_rollout_s: float
+) -> dict[str, np.ndarray]:
     """The policy's input: ``observation.state`` (7,) float32, each camera key as uint8 HxWx3 RGB
     (station frames are BGR), and the rollout time. ``frames`` maps ``front``/``wrist`` (or the full
     key) to the latest frame; a missing frame raises ``KeyError`` naming it."""
@@ -135,8 +137,12 @@ def observation(state: Sequence[float], frames: Mapping[str, Frame | None], came
 class PolicyRunner:
     """One policy under one schedule; ``step`` is one policy tick. Not thread-safe (one caller)."""
 
-    def __init__(self, policy: PolicyLike, schedule: RolloutSchedule,
-                 wall_clock: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(
+        self,
+        policy: PolicyLike,
+        schedule: RolloutSchedule,
+        wall_clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
         schedule.validate()
         self.policy = policy
         self.schedule = schedule
@@ -212,9 +218,16 @@ class PolicyThread:
     took longer than a period (a slow query) is followed at once by the next, skipping the missed
     deadlines rather than bursting."""
 
-    def __init__(self, runner: PolicyRunner, observe: Callable[[float], dict[str, np.ndarray]], *,
-                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
-                 wall_clock: Callable[[], float] = time.perf_counter, window: int = 30) -> None:
+    def __init__(
+        self,
+        runner: PolicyRunner,
+        observe: Callable[[float], dict[str, np.ndarray]],
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+        wall_clock: Callable[[], float] = time.perf_counter,
+        window: int = 30,
+    ) -> None:
         self.runner = runner
         self._observe = observe
         self._clock = clock
@@ -251,11 +264,17 @@ class PolicyThread:
 
     def stats(self) -> PolicyStats:
         times = list(self._times)
-        rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) >= 2 and times[-1] > times[0] \
+        rate = (
+            (len(times) - 1) / (times[-1] - times[0])
+            if len(times) >= 2 and times[-1] > times[0]
             else math.nan
+        )
         r = self.runner
         return PolicyStats(
-            running=self.running, actions=self._actions, queries=r.queries, rate_hz=rate,
+            running=self.running,
+            actions=self._actions,
+            queries=r.queries,
+            rate_hz=rate,
             last_inference_s=r.last_inference_s,
             mean_inference_s=r.total_inference_s / r.queries if r.queries else math.nan,
             error=self._feed.error,
@@ -304,11 +323,20 @@ class ReplayPolicy:
     no state: it is blind, which is what makes it a baseline.
     """
 
-    def __init__(self, actions: np.ndarray, fps: float, step_s: float, chunk_size: int = 10,
-                 checkpoint_id: str = "replay") -> None:
+    def __init__(
+        self,
+        actions: np.ndarray,
+        fps: float,
+        step_s: float,
+        chunk_size: int = 10,
+        checkpoint_id: str = "replay",
+    ) -> None:
         actions = np.asarray(actions, dtype=np.float32)
-        require(actions.ndim == 2 and actions.shape[1] == ACTION_DIM and len(actions) >= 1, "actions",
-                f"must be (n >= 1, {ACTION_DIM})")
+        require(
+            actions.ndim == 2 and actions.shape[1] == ACTION_DIM and len(actions) >= 1,
+            "actions",
+            f"must be (n >= 1, {ACTION_DIM})",
+        )
         require(fps > 0 and step_s > 0 and chunk_size >= 1, "fps", "fps, step_s and chunk_size must be > 0")
         self.actions = actions
         self.fps = float(fps)

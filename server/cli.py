@@ -23,6 +23,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "server.serve",
     "storage.fsck",
     "storage.index.reindex",
+    "policy.deploy.evaluate",
 )
 """Dotted names of modules with a ``register(subparsers)`` function, added after the built-ins."""
 

@@ -70,11 +70,23 @@ class PolicyEpisodeRunner(EpisodeRunner):
     ``config`` (an ``EpisodeConfig``) gives the scene: seed, object, disturbance, station; its
     ``mode`` (an operator mode) is not used."""
 
-    def __init__(self, config: EpisodeConfig, policy: PolicyLike, schedule: RolloutSchedule,
-                 rollout: RolloutConfig | None = None, **kwargs) -> None:
+    def __init__(
+        self,
+        config: EpisodeConfig,
+        policy: PolicyLike,
+        schedule: RolloutSchedule,
+        rollout: RolloutConfig | None = None,
+        **kwargs,
+    ) -> None:
         rollout = rollout or RolloutConfig()
-        super().__init__(replace(config, render_images=rollout.camera_images,
-                                 max_duration_s=max(config.max_duration_s, rollout.duration_s)), **kwargs)
+        super().__init__(
+            replace(
+                config,
+                render_images=rollout.camera_images,
+                max_duration_s=max(config.max_duration_s, rollout.duration_s),
+            ),
+            **kwargs,
+        )
         self.policy = policy
         self.schedule = schedule
         self.rollout = rollout
@@ -82,8 +94,9 @@ class PolicyEpisodeRunner(EpisodeRunner):
         self.stats: RolloutStats | None = None
         self.mode_name = MODE_NAMES[rollout.mode]
 
-    def _calibrated_frames(self, left_proc: TactileProcessor, right_proc: TactileProcessor,
-                           thresholds, wall0: float) -> Iterator[FrameRecord]:
+    def _calibrated_frames(
+        self, left_proc: TactileProcessor, right_proc: TactileProcessor, thresholds, wall0: float
+    ) -> Iterator[FrameRecord]:
         cfg, ro = self.config, self.rollout
         st = self.station
         world = st.world
@@ -102,9 +115,17 @@ class PolicyEpisodeRunner(EpisodeRunner):
         limits = st.config.gripper_limits
         feed_box = [PolicyFeed()]
         deploy = DeployController(
-            DeployConfig(mode=ro.mode, arbiter=ro.arbiter, gripper_min_mm=limits.opening_min_mm,
-                         gripper_max_mm=limits.opening_max_mm, effort_nm=cfg.reflex.effort_nm),
-            cfg.reflex, thresholds, feed=lambda: feed_box[0], enabled=lambda: True,
+            DeployConfig(
+                mode=ro.mode,
+                arbiter=ro.arbiter,
+                gripper_min_mm=limits.opening_min_mm,
+                gripper_max_mm=limits.opening_max_mm,
+                effort_nm=cfg.reflex.effort_nm,
+            ),
+            cfg.reflex,
+            thresholds,
+            feed=lambda: feed_box[0],
+            enabled=lambda: True,
             initial_opening_mm=initial.gripper_opening_mm,
         )
         arm_refused = [0]
@@ -191,8 +212,9 @@ class PolicyEpisodeRunner(EpisodeRunner):
                     world.start_disturbance()
             if lifted and world.mode is not CupMode.GRASPED and released_at is None:
                 released_at = t_frame
-            record = self._policy_record(frames, t_frame - t_start, state, last_record, deploy,
-                                         feed_box[0].action)
+            record = self._policy_record(
+                frames, t_frame - t_start, state, last_record, deploy, feed_box[0].action
+            )
             if pending is not None:
                 yield replace(pending, action=state.as_vector())
             pending = record
@@ -214,23 +236,41 @@ class PolicyEpisodeRunner(EpisodeRunner):
         faults = tuple(k.split(":", 1)[1] for k in event_counts if k.startswith("deploy_fault:"))
         r = self.runner
         self.stats = RolloutStats(
-            policy_actions=r._seq, policy_queries=r.queries,
+            policy_actions=r._seq,
+            policy_queries=r.queries,
             mean_inference_s=r.total_inference_s / r.queries if r.queries else math.nan,
-            arm_refused=arm_refused[0], gripper_refused=memory.refused,
+            arm_refused=arm_refused[0],
+            gripper_refused=memory.refused,
             reflex_latches=event_counts.get("arbiter:latch", 0),
-            reflex_releases=event_counts.get("arbiter:release", 0), faults=faults,
+            reflex_releases=event_counts.get("arbiter:release", 0),
+            faults=faults,
         )
         self.result = EpisodeResult(
-            seed=cfg.seed, mode=self.mode_name, object_name=cfg.object_name, disturbance=cfg.disturbance,
-            outcome=outcome, regime=regime, duration_s=st.now_s - t_start, frames=frames,
-            wall_s=self._wall() - wall0, control_steps=k_ctrl, manual_presses=0,
+            seed=cfg.seed,
+            mode=self.mode_name,
+            object_name=cfg.object_name,
+            disturbance=cfg.disturbance,
+            outcome=outcome,
+            regime=regime,
+            duration_s=st.now_s - t_start,
+            frames=frames,
+            wall_s=self._wall() - wall0,
+            control_steps=k_ctrl,
+            manual_presses=0,
             disturbance_peak_n=None if push is None or not world.disturbance_started else push.peak_n,
             events=event_counts,
         )
         st.close_all()
 
-    def _policy_record(self, index: int, t_s: float, state: FollowerState, record: StepRecord | None,
-                       deploy: DeployController, action: PolicyAction | None) -> FrameRecord:
+    def _policy_record(
+        self,
+        index: int,
+        t_s: float,
+        state: FollowerState,
+        record: StepRecord | None,
+        deploy: DeployController,
+        action: PolicyAction | None,
+    ) -> FrameRecord:
         """``leader_target_rad``/``leader_gripper_mm`` carry the policy's newest action (the command
         that drives the arm in place of the leader)."""
         st = self.station
@@ -244,14 +284,22 @@ class PolicyEpisodeRunner(EpisodeRunner):
         leader = st.leader.read_state()
         joints = tuple(action.joints_rad) if action is not None else tuple(state.joints_rad)
         return FrameRecord(
-            index=index, t_s=t_s, state=state.as_vector(), action=state.as_vector(), leader=leader,
+            index=index,
+            t_s=t_s,
+            state=state.as_vector(),
+            action=state.as_vector(),
+            leader=leader,
             leader_target_rad=joints,
             leader_gripper_mm=action.gripper_mm if action is not None else math.nan,
-            saturated=(), images=images, tactile=record.metrics if record is not None else None,
+            saturated=(),
+            images=images,
+            tactile=record.metrics if record is not None else None,
             controller_state=record.state if record is not None else "idle",
             reflex_action=record.action if record is not None else "none",
             events=record.events if record is not None else (),
-            gripper_command=record.command if record is not None else None, mode=self.mode_name,
-            phase=out.phase.value if out is not None else "waiting", true_force_n=st.world.squeeze_force_n,
+            gripper_command=record.command if record is not None else None,
+            mode=self.mode_name,
+            phase=out.phase.value if out is not None else "waiting",
+            true_force_n=st.world.squeeze_force_n,
             cup_mode=st.world.mode.value,
         )
