@@ -35,6 +35,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
+from typing import Any
 
 from controller.arbiter import ArbiterBranch, ArbiterConfig, ArbiterMemory, RuntimeMode, arbiter_step
 from controller.config_loader import require
@@ -367,8 +368,35 @@ class DeployController:
         self.deploy_config = replace(self.deploy_config, mode=mode)
 
 
+class ControllerSwitch:
+    """The live loop's controller: the station's reflex controller, or a rollout's
+    ``DeployController`` while one runs. ``use`` swaps between ticks (one reference assignment, read
+    once per tick by the loop thread), so the loop itself is never rebuilt."""
+
+    def __init__(self, default: Any) -> None:
+        self.default = default
+        self._active = default
+
+    @property
+    def active(self) -> Any:
+        return self._active
+
+    @property
+    def deploying(self) -> bool:
+        return self._active is not self.default
+
+    def use(self, controller: Any | None) -> None:
+        """Run ``controller`` from the next tick on (None: back to the default)."""
+        self._active = self.default if controller is None else controller
+
+    def step(self, metrics: TactileMetrics, intent: OperatorIntent, gripper_state: GripperState,
+             t_s: float) -> Any:
+        return self._active.step(metrics, intent, gripper_state, t_s)
+
+
 __all__ = [
     "LATCHED_STATES",
+    "ControllerSwitch",
     "DeployConfig",
     "DeployController",
     "DeployMemory",

@@ -63,6 +63,9 @@ def create_app(
 
         runtime = runtime_factory(settings.runtime)
         runtime.start()
+        from server.deploy import DeployService
+
+        app.state.deploy = DeployService(runtime)
         pump = TelemetryPump(runtime)
         streams = CameraStreams(STREAM_NAMES, runtime.latest_frame, settings.streams)
         app.state.runtime, app.state.telemetry, app.state.streams = runtime, pump, streams
@@ -81,6 +84,7 @@ def create_app(
             viewer.stop()
             streams.stop()
             pump.stop()
+            app.state.deploy.close()
             runtime.stop()
 
     app = FastAPI(
@@ -99,10 +103,11 @@ def create_app(
     _storage_handlers(app)
 
     from server.api import admin, episodes, labeling, station
+    from server.api import deploy as deploy_api
     from server.api import streams as stream_api
     from server.ws import router as ws_router
 
-    for module in (station, episodes, stream_api, labeling, admin):
+    for module in (station, episodes, stream_api, labeling, admin, deploy_api):
         app.include_router(module.router, prefix="/api")
     labeling.install(app, settings)
     app.include_router(ws_router)

@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from controller.config_loader import require, to_mapping, validate_tree
+from controller.deploy import ControllerSwitch
 from controller.hardware.interfaces import DeviceError, FollowerState
 from controller.loop import ControlLoop, LoopConfig, StepRecord
 from controller.reflex import ReflexConfig, ReflexController, ReflexThresholds
@@ -156,6 +157,9 @@ class _Rig:
         self.controller = ReflexController(
             cfg.reflex, self.thresholds, initial_opening_mm=initial.gripper_opening_mm
         )
+        # A policy rollout (server.deploy) swaps its controller in here between ticks.
+        self.switch = ControllerSwitch(self.controller)
+        self.arm_refused = 0
         self.driver = RealtimeDriver(st, rate=cfg.sim_rate)
         rate = cfg.sim_rate
         self.actuation_refused = 0
@@ -163,7 +167,7 @@ class _Rig:
         self._on_tick = on_tick
         self.loop = ControlLoop(
             LoopConfig(period_s=cfg.reflex.period_s, realtime=False, spin_s=0.0, log_path=None),
-            self.controller,
+            self.switch,
             # Half the staleness horizon: a frame period (33 ms) plus a worker delay of up to ~7 ms
             # passes; beyond that the loop processes the waiting frame itself (acquisition module).
             tactile=self.pipeline.fresh_provider(st.clock, 0.5 * cfg.reflex.stale_after_s),
@@ -172,6 +176,7 @@ class _Rig:
             actuate=self._actuate,
             clock=st.clock,
             sleep=lambda s: time.sleep(s / rate),
+            actuate_arm=self._actuate_arm,
         )  # the loop sleeps station seconds; the driver scales
         # The virtual leader starts where the follower is, so arming never makes the arm jump.
         st.leader.set_pose(
@@ -219,6 +224,13 @@ class _Rig:
         except DeviceError:
             # Disarmed or e-stopped: the follower refuses; the loop must keep running (and show it).
             self.actuation_refused += 1
+
+    def _actuate_arm(self, joints_rad: tuple[float, ...]) -> None:
+        # A policy's arm target: range-checked by the follower and refused (counted), never clamped.
+        try:
+            self.station.follower.command_joints(joints_rad)
+        except DeviceError:
+            self.arm_refused += 1
 
     def request_rearm(self) -> None:
         self._rearm = True
@@ -657,6 +669,8 @@ class StationRuntime:
                 raise RuntimeConflict("stop or discard the recording before resetting the scene")
             if self._scripted is not None:
                 raise RuntimeConflict("the scripted operator is running")
+            if rig.switch.deploying:
+                raise RuntimeConflict("a policy rollout is running; stop it first")
             if object_name is not None and object_name not in CUPS:
                 raise ValueError(f"unknown object {object_name!r} (known: {', '.join(sorted(CUPS))})")
             self._reset_locked(
@@ -683,6 +697,8 @@ class StationRuntime:
             rig = self._rig_or_conflict()
             if self._scripted is not None:
                 raise RuntimeConflict("the scripted operator is already running")
+            if rig.switch.deploying:
+                raise RuntimeConflict("a policy rollout is running; stop it first")
             if record and self._recording is not None:
                 raise RuntimeConflict("a recording is already open; stop it, or run without record")
             if self._scene_used or rig.station.world.mode is not CupMode.ON_TABLE:
@@ -723,14 +739,17 @@ class StationRuntime:
 
     # --- recording ----------------------------------------------------------------------------------
 
-    def start_recording(self, task: str, operator: str = "", extra: dict[str, Any] | None = None) -> int:
+    def start_recording(self, task: str, operator: str = "", extra: dict[str, Any] | None = None,
+                        mode: str | None = None) -> int:
+        """``mode``: the episode's collection mode when not the session's (a policy rollout)."""
         with self._lock:
             self._rig_or_conflict()
             if self._recording is not None:
                 raise RuntimeConflict(f"episode {self._recording['episode_index']} is already recording")
-            return self._start_recording_locked(task, operator, extra or {})
+            return self._start_recording_locked(task, operator, extra or {}, mode)
 
-    def _start_recording_locked(self, task: str, operator: str, extra: dict[str, Any]) -> int:
+    def _start_recording_locked(self, task: str, operator: str, extra: dict[str, Any],
+                                mode: str | None = None) -> int:
         from storage.metadata import CollectionMode, EpisodeMetadata
 
         rig = self._rig
@@ -738,8 +757,9 @@ class StationRuntime:
         if not task.strip():
             raise ValueError("task must not be empty")
         condition = "disturbance" if rig.disturbance else "nominal"
+        mode = mode or self._mode.value
         meta = EpisodeMetadata(
-            collection_mode=CollectionMode(self._mode.value),
+            collection_mode=CollectionMode(mode),
             operator=operator,
             object_name=rig.object_name,
             condition=condition,
@@ -751,7 +771,7 @@ class StationRuntime:
         self._recording = {
             "episode_index": index,
             "task": task,
-            "mode": self._mode.value,
+            "mode": mode,
             "started_wall_s": self._wall(),
             "frames": 0,
             "skipped": 0,
@@ -913,7 +933,7 @@ class StationRuntime:
                         self._finish_scripted()
             leader = st.leader.read_state()
             target = rig.teleop.target(leader)
-            if self._armed and state.enabled and not state.estopped:
+            if self._armed and state.enabled and not state.estopped and not rig.switch.deploying:
                 try:
                     follower.command_joints(target.joints_rad)
                 except DeviceError as exc:
