@@ -52,7 +52,8 @@ def test_checkpoints_list_the_recorded_demo(client: TestClient) -> None:
 def test_bad_requests_are_4xx_and_leave_nothing_running(client: TestClient) -> None:
     assert client.post("/api/deploy/start", json={**BODY, "checkpoint": "replay:nope#0"}).status_code == 404
     assert client.post("/api/deploy/start", json={**BODY, "checkpoint": "/etc"}).status_code == 404
-    assert client.post("/api/deploy/start", json={**BODY, "checkpoint": "x", "schedule": "fast"}).status_code == 422
+    res = client.post("/api/deploy/start", json={**BODY, "checkpoint": "x", "schedule": "fast"})
+    assert res.status_code == 422
     bad = {**BODY, "checkpoint": "replay:station#0", "g_close_mm": 66.0, "g_open_mm": 60.0}
     res = client.post("/api/deploy/start", json=bad)
     assert res.status_code == 400 and "g_open_mm" in res.json()["detail"]
@@ -70,7 +71,8 @@ def test_arbiter_rollout_records_an_episode_and_estop_ends_it(client: TestClient
     st = res.json()
     assert st["active"] and st["mode"] == "policy_arbiter" and st["checkpoint_id"] == "replay:station#0"
     # Another start, a scene reset or the scripted operator conflict while it runs.
-    assert client.post("/api/deploy/start", json={**BODY, "checkpoint": "replay:station#0"}).status_code == 409
+    again = client.post("/api/deploy/start", json={**BODY, "checkpoint": "replay:station#0"})
+    assert again.status_code == 409
     assert client.post("/api/sim/reset", json={}).status_code == 409
     # The replayed demonstration closes on the cup: the arbiter hands the gripper to the reflex.
     st = wait_for(lambda: (s := client.get("/api/deploy/status").json())["arbiter"]["reflex_active"] and s)
