@@ -27,7 +27,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -129,10 +129,8 @@ class DeployService:
             schedule = schedule_for(request.schedule)
         except ValueError as exc:
             raise DeployError(str(exc)) from None
-        arbiter = ArbiterConfig(
-            g_close_mm=ArbiterConfig.g_close_mm if request.g_close_mm is None else request.g_close_mm,
-            g_open_mm=ArbiterConfig.g_open_mm if request.g_open_mm is None else request.g_open_mm,
-        )
+        changes = {"g_close_mm": request.g_close_mm, "g_open_mm": request.g_open_mm}
+        arbiter = replace(ArbiterConfig(), **{k: v for k, v in changes.items() if v is not None})
         try:
             arbiter.validate()
         except ValueError as exc:
