@@ -75,6 +75,10 @@ class EvaluateOptions:
     duration_s: float = 20.0
     render_process: bool = True
     tactile_video: bool = True
+    report: Path | None = None
+    """Where trials.csv / summary.json go (default: ``out``)."""
+    progress: Path | None = None
+    """JSONL file appended after each trial (the jobs service reads it)."""
 
     @property
     def mode_name(self) -> str:
@@ -238,6 +242,25 @@ def _rollout_config(options: EvaluateOptions) -> Any:
     )
 
 
+def _progress(path: Path, options: EvaluateOptions, rows: Sequence[TrialRow], wall_s: float) -> None:
+    done = len(rows)
+    stable = sum(1 for r in rows if r.result.outcome.label.value == "stable")
+    drops = sum(1 for r in rows if r.result.outcome.label.value == "drop")
+    record = {
+        "step": done,
+        "total_steps": options.trials,
+        "wall_s": round(wall_s, 3),
+        "eta_s": round(wall_s / done * (options.trials - done), 3),
+        "seed": options.seed,
+        "stable_rate": stable / done,
+        "drop_rate": drops / done,
+        "label": rows[-1].result.outcome.label.value,
+    }
+    with path.open("a") as fh:
+        fh.write(json.dumps(record) + "\n")
+        fh.flush()
+
+
 def run_trials(options: EvaluateOptions, policy: Any, stream: TextIO, recorder: Any = None) -> list[TrialRow]:
     """Run the trials (recording each into ``recorder`` when given), printing one row per trial."""
     from controller.config_loader import to_mapping
@@ -254,6 +277,7 @@ def run_trials(options: EvaluateOptions, policy: Any, stream: TextIO, recorder: 
         file=stream,
     )
     _print_header(stream)
+    started = time.perf_counter()
     rows: list[TrialRow] = []
     hardware = None
     with contextlib.ExitStack() as stack:
@@ -304,6 +328,8 @@ def run_trials(options: EvaluateOptions, policy: Any, stream: TextIO, recorder: 
             row = TrialRow(i, config.seed, result, runner.stats, episode_index)
             rows.append(row)
             _print_row(row, stream)
+            if options.progress is not None:
+                _progress(options.progress, options, rows, time.perf_counter() - started)
     summary = summarize(rows)
     print(
         f"summary ({options.mode_name}, {options.condition}): stable {_fmt(summary['stable'])}; "
@@ -438,6 +464,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="draw the images in this process",
     )
     parser.add_argument(
+        "--report", type=Path, default=None, help="directory for trials.csv and summary.json (default: --out)"
+    )
+    parser.add_argument(
+        "--progress", type=Path, default=None, help="append one JSON line per finished trial to this file"
+    )
+    parser.add_argument(
         "--no-tactile-video",
         dest="tactile_video",
         action="store_false",
@@ -462,6 +494,8 @@ def _options(args: argparse.Namespace) -> EvaluateOptions:
         duration_s=args.duration_s,
         render_process=args.render_process,
         tactile_video=args.tactile_video,
+        report=args.report,
+        progress=args.progress,
     )
 
 
@@ -482,6 +516,14 @@ def _check(options: EvaluateOptions) -> str | None:
             probe.unlink()
         except OSError as exc:
             return f"--out {options.out} is not writable: {exc.strerror or exc}"
+    for flag, path in (("--report", options.report), ("--progress", options.progress)):
+        if path is None:
+            continue
+        target = path if flag == "--report" else path.parent
+        try:
+            target.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            return f"{flag} {path}: {exc.strerror or exc}"
     try:
         _rollout_config(options)
     except ValueError as exc:
@@ -527,9 +569,11 @@ def run(args: argparse.Namespace, stream: TextIO | None = None, errors: TextIO |
             with recorder:
                 rows = run_trials(options, policy, stream, recorder)
             print(f"recorded {len(rows)} episode(s) into {root}", file=stream)
-            write_outputs(options.out, options, str(policy.spec.checkpoint_id), rows)
+        report = options.report or options.out
+        if report is not None:
+            write_outputs(report, options, str(policy.spec.checkpoint_id), rows)
             print(
-                f"wrote {options.out / 'trials.csv'} and {options.out / 'summary.json'} "
+                f"wrote {report / 'trials.csv'} and {report / 'summary.json'} "
                 f"({time.perf_counter() - started:.1f} s)",
                 file=stream,
             )
