@@ -105,3 +105,19 @@ def test_policy_only_rollout_start_stop(client: TestClient) -> None:
     assert st["active"] is False and st["last"]["episode"]["mode"] == "policy"
     # Back on the station's own controller: the scene can be reset again.
     assert client.post("/api/sim/reset", json={}).status_code == 200
+
+
+def test_disarm_during_a_rollout_ends_it_and_the_arm_stays_put(client: TestClient) -> None:
+    _reset(client)
+    res = client.post("/api/deploy/start", json={**BODY, "schedule": "pi05", "record": False,
+                                                 "checkpoint": "replay:station#0"})
+    assert res.status_code == 200, res.text
+    wait_for(lambda: client.get("/api/deploy/status").json()["policy"]["actions"] >= 15)
+    assert client.post("/api/session/disarm").status_code == 200
+    st = wait_for(lambda: not (s := client.get("/api/deploy/status").json())["active"] and s, timeout_s=10)
+    assert st["last"]["reason"] == "disarmed" and st["last"]["episode"] is None  # record: false
+    # Disarmed: neither the policy nor the leader drives the arm any more.
+    before = client.get("/api/sim/pose").json()["joints_rad"]
+    time.sleep(1.0)
+    after = client.get("/api/sim/pose").json()["joints_rad"]
+    assert max(abs(a - b) for a, b in zip(before, after, strict=True)) < 1e-3

@@ -88,8 +88,12 @@ def test_deploy_panel_runs_a_policy_arbiter_rollout(server_url: str) -> None:
         page.select_option("#deploy-checkpoint", "replay:station#0")
         page.click("#deploy-policy-only")
         expect(page.locator("#deploy-policy-only")).to_have_class("on")
+        expect(page.locator("#deploy-g-close")).to_be_disabled()
         page.click("#deploy-with-arbiter")
         expect(page.locator("#deploy-with-arbiter")).to_have_class("on")
+        # The demonstration holds the cup at ~55-56 mm: close intent above that, open near the stroke.
+        page.fill("#deploy-g-close", "60")
+        page.fill("#deploy-g-open", "66")
         page.click("#deploy-start", no_wait_after=True)
         expect(page.locator("#deploy-state")).to_contain_text("policy_arbiter", timeout=10_000)
         expect(page.locator("#deploy-state")).to_contain_text("running", timeout=10_000)
@@ -98,10 +102,9 @@ def test_deploy_panel_runs_a_policy_arbiter_rollout(server_url: str) -> None:
             """() => parseFloat(document.getElementById('deploy-rate').textContent) > 3""", timeout=20_000)
         expect(page.locator("#deploy-inference")).to_contain_text("ms")
         page.screenshot(path=str(ARTIFACTS / "deploy-running.png"))
-        # Default thresholds (g_close 55 mm) sit at the demonstration's hold opening; whether the
-        # reflex latches is the arbiter's call — the panel must show the authority either way.
-        expect(page.locator("#deploy-arbiter")).to_contain_text("has the gripper", timeout=10_000)
-        time.sleep(3.0)
+        expect(page.locator("#deploy-arbiter")).to_contain_text("policy has the gripper", timeout=10_000)
+        # The replayed demonstration closes on the cup: the arbiter hands the gripper to the reflex.
+        expect(page.locator("#deploy-arbiter")).to_contain_text("reflex has the gripper", timeout=30_000)
         page.screenshot(path=str(ARTIFACTS / "deploy-arbiter.png"))
         page.click("#deploy-stop", no_wait_after=True)
         expect(page.locator("#deploy-state")).to_contain_text("idle (last: replay:station#0", timeout=15_000)

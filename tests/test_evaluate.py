@@ -74,6 +74,17 @@ def test_replay_rollouts_are_paired_deterministic_and_the_arbiter_takes_the_gras
     assert _comparable(again) == _comparable(arb)
 
 
+def test_disturbance_is_armed_when_the_held_cup_reaches_the_place_target(demo: Path) -> None:
+    policy = load_checkpoint(f"replay:{demo}", PI05_SCHEDULE.period_s)
+    config = trial_episode_config(DEMO_SEED, 0, "disturbance")
+    runner = PolicyEpisodeRunner(config, policy, PI05_SCHEDULE,
+                                 RolloutConfig(mode=RuntimeMode.POLICY_ARBITER, arbiter=ARBITER,
+                                               camera_images=False))
+    result = runner.run()
+    assert result.disturbance and result.outcome.lifted
+    assert result.disturbance_peak_n is not None and result.disturbance_peak_n > 0
+
+
 def test_evaluate_cli_records_trials_for_labeling(demo: Path, tmp_path: Path) -> None:
     out = tmp_path / "eval"
     proc = _cli("evaluate", "--checkpoint", f"replay:{demo}#0", "--trials", "1", "--condition", "id",

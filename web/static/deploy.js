@@ -12,6 +12,8 @@
     withArbiter = on;
     byId("deploy-with-arbiter").classList.toggle("on", on);
     byId("deploy-policy-only").classList.toggle("on", !on);
+    byId("deploy-g-close").disabled = !on;
+    byId("deploy-g-open").disabled = !on;
   }
 
   async function loadCheckpoints() {
@@ -68,6 +70,10 @@
       record: byId("deploy-record").checked,
       task: byId("task").value,
     };
+    if (withArbiter) {
+      body.g_close_mm = Number(byId("deploy-g-close").value);
+      body.g_open_mm = Number(byId("deploy-g-open").value);
+    }
     api("POST", "/deploy/start", body).then((st) => { render(st); toast(`rollout of ${st.checkpoint_id} started`); }).catch(() => {});
   }
 
