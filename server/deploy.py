@@ -94,6 +94,10 @@ class DeployService:
         for latest in sorted(data_dir.glob("**/checkpoints/latest"))[:MAX_LISTED_RUNS]:
             run = latest.parent.parent
             out.append({"id": str(run.relative_to(data_dir)), "kind": "trained", "checkpoint": str(run)})
+        for config in sorted(data_dir.glob("**/pretrained_model/config.json"))[:MAX_LISTED_RUNS]:
+            model = config.parent
+            out.append({"id": f"lerobot:{model.relative_to(data_dir)}", "kind": "lerobot",
+                        "checkpoint": f"lerobot:{model}"})
         datasets = data_dir / "datasets"
         if datasets.is_dir():
             from storage.errors import DatasetError
@@ -228,6 +232,12 @@ class DeployService:
 
     def _finish(self, rollout: _Rollout, reason: str, save: bool) -> None:
         rollout.thread.stop(timeout_s=10.0)
+        close = getattr(rollout.thread.runner.policy, "close", None)
+        if callable(close):  # a policy server process
+            try:
+                close()
+            except Exception as exc:
+                log.error("closing the policy failed: %s", exc)
         rt = self._rt
         summary: dict[str, Any] | None = None
         with rt._lock:

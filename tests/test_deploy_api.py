@@ -116,7 +116,9 @@ def test_disarm_during_a_rollout_ends_it_and_the_arm_stays_put(client: TestClien
     assert client.post("/api/session/disarm").status_code == 200
     st = wait_for(lambda: not (s := client.get("/api/deploy/status").json())["active"] and s, timeout_s=10)
     assert st["last"]["reason"] == "disarmed" and st["last"]["episode"] is None  # record: false
-    # Disarmed: neither the policy nor the leader drives the arm any more.
+    # Disarmed: neither the policy nor the leader drives the arm any more (once the arm has reached
+    # the last target it was sent, it stays there).
+    time.sleep(1.5)
     before = client.get("/api/sim/pose").json()["joints_rad"]
     time.sleep(1.0)
     after = client.get("/api/sim/pose").json()["joints_rad"]

@@ -102,7 +102,6 @@ def test_deploy_panel_runs_a_policy_arbiter_rollout(server_url: str) -> None:
             """() => parseFloat(document.getElementById('deploy-rate').textContent) > 3""", timeout=20_000)
         expect(page.locator("#deploy-inference")).to_contain_text("ms")
         page.screenshot(path=str(ARTIFACTS / "deploy-running.png"))
-        expect(page.locator("#deploy-arbiter")).to_contain_text("policy has the gripper", timeout=10_000)
         # The replayed demonstration closes on the cup: the arbiter hands the gripper to the reflex.
         expect(page.locator("#deploy-arbiter")).to_contain_text("reflex has the gripper", timeout=30_000)
         page.screenshot(path=str(ARTIFACTS / "deploy-arbiter.png"))

@@ -547,6 +547,17 @@ def run(args: argparse.Namespace, stream: TextIO | None = None, errors: TextIO |
         policy = load_checkpoint(options.checkpoint, schedule_for(options.schedule).period_s, options.device)
     except CheckpointError as exc:
         return fail(COMMAND, str(exc), errors)
+    try:
+        return _run_loaded(options, policy, stream, errors)
+    finally:
+        close = getattr(policy, "close", None)
+        if callable(close):  # a policy server process
+            close()
+
+
+def _run_loaded(options: EvaluateOptions, policy: Any, stream: TextIO, errors: TextIO) -> int:
+    from server.cli import fail
+
     started = time.perf_counter()
     from controller.sim.episode import EpisodeError
     from controller.sim.render_process import RenderProcessError
