@@ -3,8 +3,10 @@ loop's late ticks with a policy running against without one.
 
 1. Inference: ``predict_chunk`` wall time per query on a station-sized observation (7-D state and
    480x640 RGB for each camera the policy reads), for the replay baseline and for every
-   ``--checkpoint`` given (``policy.inference.load_policy``; pass one per trainer preset, e.g. a
-   ``cpu`` and a ``paper`` run). With each schedule's query rate this is the policy's CPU share:
+   ``--checkpoint`` given (any ``evaluate --checkpoint`` form: a trainer run via
+   ``policy.inference.load_policy`` — pass one per preset, e.g. a ``cpu`` and a ``paper`` run — or
+   ``lerobot:DIR``, served from the lerobot environment over the socket). With each schedule's
+   query rate this is the policy's CPU share:
    ACT (15 Hz, a query per tick) and π0.5 (20 Hz, one query per 10 actions = 2 queries/s).
 2. Command latency: the policy thread publishes an action (stamped on the monotonic clock); the
    paced 25 Hz loop's ``DeployController`` sends its arm targets to the follower sink, which stamps
@@ -17,6 +19,7 @@ loop's late ticks with a policy running against without one.
 
     python benchmarks/bench_deploy.py --seconds 10
     python benchmarks/bench_deploy.py --checkpoint runs/cpu --checkpoint runs/paper
+    python benchmarks/bench_deploy.py --checkpoint lerobot:path/to/pretrained_model
 
 Figures depend on the machine several-fold; read them beside the reference line printed first.
 """
@@ -124,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--queries", type=int, default=50, help="inference queries per policy (default 50)")
     parser.add_argument("--checkpoint", action="append", default=[], help="trained checkpoint (repeatable)")
     parser.add_argument("--no-realtime", action="store_true", help="do not try SCHED_FIFO")
+    parser.add_argument("--rollout-replay", action="store_true",
+                        help="use the replay baseline in the loop windows even when checkpoints are given")
     args = parser.parse_args(argv)
 
     print(measure_reference().line())
@@ -132,12 +137,12 @@ def main(argv: list[str] | None = None) -> int:
     bench_inference("replay baseline", replay, args.queries)
     loaded = []
     for ckpt in args.checkpoint:
-        from policy.inference import load_policy
+        from policy.deploy.checkpoints import load_checkpoint
 
-        policy = load_policy(ckpt, device="cpu")
+        policy = load_checkpoint(ckpt, ACT_SCHEDULE.period_s, "cpu")
         loaded.append(policy)
         bench_inference(f"{policy.spec.checkpoint_id}", policy, args.queries)
-    rollout_policy = loaded[0] if loaded else replay
+    rollout_policy = replay if args.rollout_replay or not loaded else loaded[0]
     print(f"rollout policy for the loop windows: {rollout_policy.spec.checkpoint_id} "
           f"(ACT schedule, {ACT_SCHEDULE.rate_hz:g} Hz); pi05 schedule period "
           f"{PI05_SCHEDULE.period_s * 1e3:.0f} ms x {PI05_SCHEDULE.n_action_steps}")
