@@ -11,6 +11,8 @@ loop's late ticks with a policy running against without one.
 2. Command latency: the policy thread publishes an action (stamped on the monotonic clock); the
    paced 25 Hz loop's ``DeployController`` sends its arm targets to the follower sink, which stamps
    the arrival. Expected: up to one loop period (40 ms), about 20 ms on average.
+   The socket transport of an out-of-process policy is timed separately (state only, and with one
+   station-sized image).
 3. Late ticks: three windows of the real paced loop — reflex alone, a policy rollout (policy thread
    + deploy controller, ACT schedule), reflex alone again — with a bare sleep+spin pacer in its own
    process over all three (``bench_loop.reference_pacer``), so platform stalls are told apart from
@@ -27,6 +29,7 @@ Figures depend on the machine several-fold; read them beside the reference line 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import multiprocessing as mp
 import sys
@@ -85,6 +88,30 @@ def bench_inference(name: str, policy, queries: int) -> None:
           f"CPU share at ACT 15 q/s {100 * p50 * 15 / 1e3:.1f} %, at pi05 2 q/s {100 * p50 * 2 / 1e3:.1f} %")
 
 
+def bench_socket(queries: int) -> None:
+    """Round trip of the policy-server socket (replay served by this interpreter: the transport only)."""
+    import tempfile
+
+    from policy.deploy.remote import RemotePolicy
+
+    with tempfile.TemporaryDirectory() as tmp:
+        np.savez(Path(tmp) / "demo.npz", actions=synthetic_demo())
+        with RemotePolicy.spawn(sys.executable, ["--replay-npz", str(Path(tmp) / "demo.npz")]) as remote:
+            for label, keys in (("state only", ()), ("+ one 480x640 image", ("observation.images.front",))):
+                # The client sends the keys its spec names; widen it so the image crosses the socket.
+                remote.spec = dataclasses.replace(remote.spec, camera_keys=keys)
+                rng = np.random.default_rng(2)
+                times = []
+                for _ in range(queries + 3):
+                    obs = station_observation(keys, rng)
+                    t0 = time.perf_counter()
+                    remote.predict_chunk(obs)
+                    times.append(time.perf_counter() - t0)
+                ms = np.array(times[3:]) * 1e3
+                print(f"policy-server socket round trip, {label}: p50 {percentile(ms, 50):.2f} ms, "
+                      f"p90 {percentile(ms, 90):.2f} ms over {ms.size}")
+
+
 def run_window(seconds: float, policy, config: LoopConfig) -> dict:
     """One paced window on the wall clock; with ``policy`` a rollout runs (ACT schedule)."""
     rig = Rig(time.monotonic)
@@ -95,8 +122,9 @@ def run_window(seconds: float, policy, config: LoopConfig) -> dict:
         controller = ReflexController(reflex_cfg, ReflexThresholds.default())
         actuate_arm = None
     else:
-        thread = PolicyThread(PolicyRunner(policy, ACT_SCHEDULE),
-                              lambda t: observation(np.zeros(7), {}, (), t))
+        rng = np.random.default_rng(1)
+        keys = tuple(policy.spec.camera_keys)
+        thread = PolicyThread(PolicyRunner(policy, ACT_SCHEDULE), lambda t: station_observation(keys, rng))
         controller = DeployController(DeployConfig(mode=RuntimeMode.POLICY_ARBITER), reflex_cfg,
                                       ReflexThresholds.default(), feed=thread.feed, enabled=lambda: True)
 
@@ -135,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     replay = ReplayPolicy(synthetic_demo(), fps=30.0, step_s=ACT_SCHEDULE.period_s, chunk_size=20,
                           checkpoint_id="replay:synthetic")
     bench_inference("replay baseline", replay, args.queries)
+    bench_socket(args.queries)
     loaded = []
     for ckpt in args.checkpoint:
         from policy.deploy.checkpoints import load_checkpoint
