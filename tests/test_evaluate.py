@@ -156,12 +156,17 @@ def test_replay_of_a_missing_episode_is_a_checkpoint_error(demo: Path) -> None:
 @pytest.mark.skipif(importlib.util.find_spec("policy.inference") is None
                     or importlib.util.find_spec("policy.train") is None,
                     reason="the trainer (policy.inference / policy.train) is not in this tree")
-def test_evaluate_a_trained_checkpoint_through_load_policy(demo: Path, tmp_path: Path) -> None:
-    run = tmp_path / "run"
-    proc = _cli("train", "--dataset", str(demo), "--preset", "cpu", "--steps", "2", "--batch", "2",
-                "--seed", "0", "--out", str(run))
+def test_evaluate_a_trained_checkpoint_through_load_policy(tmp_path: Path) -> None:
+    # The trainer's train/validation split needs two episodes.
+    proc = _cli("collect", "--mode", "reflex", "--episodes", "2", "--seed", str(DEMO_SEED), "--out",
+                str(tmp_path / "data"), "--no-tactile-video")
     assert proc.returncode == 0, proc.stderr
+    run = tmp_path / "run"
+    proc = _cli("train", "--dataset", str(tmp_path / "data" / "datasets" / "sim_reflex_plastic_cup"),
+                "--preset", "cpu", "--steps", "2", "--batch", "2", "--seed", "0", "--out", str(run))
+    assert proc.returncode == 0, proc.stderr
+    # pi05 schedule: 2 queries/s keeps a CPU-trained ACT's inference cost small in the suite.
     proc = _cli("evaluate", "--checkpoint", str(run), "--trials", "1", "--arbiter", "off",
-                "--seed", str(DEMO_SEED), "--duration-s", "6")
+                "--seed", str(DEMO_SEED), "--duration-s", "6", "--schedule", "pi05")
     assert proc.returncode == 0, proc.stderr
     assert "policy " in proc.stdout and "summary" in proc.stdout
