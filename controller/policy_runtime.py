@@ -28,7 +28,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -295,7 +295,9 @@ class PolicyThread:
             except Exception as exc:  # the policy's failure is reported, never raised into the loop
                 self._feed = PolicyFeed(self._feed.action, f"{type(exc).__name__}: {exc}")
                 return
-            self._feed = PolicyFeed(action, None)
+            # Stamped when it is published (after the query): the loop's staleness check and the
+            # command latency count from when the action became available.
+            self._feed = PolicyFeed(replace(action, t_s=self._clock()), None)
             self._actions += 1
             self._times.append(self._wall())
             next_s += period
@@ -360,8 +362,6 @@ def schedule_for(name: str, overrides: Mapping[str, Any] | None = None) -> Rollo
         raise ValueError(f"unknown schedule {name!r} (known: {', '.join(sorted(SCHEDULES))})")
     schedule = SCHEDULES[name]
     if overrides:
-        from dataclasses import replace
-
         schedule = replace(schedule, **dict(overrides))
     schedule.validate()
     return schedule
