@@ -27,15 +27,18 @@ log = logging.getLogger("reflex_station.runtime")
 class RecordingMixin:
     # --- recording ----------------------------------------------------------------------------------
 
-    def start_recording(self, task: str, operator: str = "", extra: dict[str, Any] | None = None) -> int:
+    def start_recording(self, task: str, operator: str = "", extra: dict[str, Any] | None = None,
+                        mode: str | None = None) -> int:
+        """``mode``: the episode's collection mode when not the session's (a policy rollout)."""
         with self._lock:
             self._rig_or_conflict()
             self._refuse_if_estopped("start recording")
             if self._recording is not None:
                 raise RuntimeConflict(f"episode {self._recording['episode_index']} is already recording")
-            return self._start_recording_locked(task, operator, extra or {})
+            return self._start_recording_locked(task, operator, extra or {}, mode)
 
-    def _start_recording_locked(self, task: str, operator: str, extra: dict[str, Any]) -> int:
+    def _start_recording_locked(self, task: str, operator: str, extra: dict[str, Any],
+                                mode: str | None = None) -> int:
         from storage.metadata import CollectionMode, EpisodeMetadata
 
         rig = self._rig
@@ -43,8 +46,9 @@ class RecordingMixin:
         if not task.strip():
             raise ValueError("task must not be empty")
         condition = "disturbance" if rig.disturbance else "nominal"
+        mode = mode or self._mode.value
         meta = EpisodeMetadata(
-            collection_mode=CollectionMode(self._mode.value),
+            collection_mode=CollectionMode(mode),
             operator=operator,
             object_name=rig.object_name,
             condition=condition,
@@ -56,7 +60,7 @@ class RecordingMixin:
         self._recording = {
             "episode_index": index,
             "task": task,
-            "mode": self._mode.value,
+            "mode": mode,
             "started_wall_s": self._wall(),
             "started_sim_s": rig.station.now_s,
             "frames": 0,

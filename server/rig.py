@@ -17,6 +17,7 @@ from controller.assembly import (
     guarded_tactile,
     open_station,
 )
+from controller.deploy import ControllerSwitch
 from controller.hardware.interfaces import PIPER_JOINT_NAMES, DeviceError, FollowerState, LeaderState
 from controller.loop import ControlLoop, LoopConfig
 from controller.sim.scenario import sample_scenario
@@ -73,6 +74,9 @@ class _Rig:
         initial = st.follower.read_state()
         control = build_control(cfg.station, cfg.reflex, calibration, mode, initial)
         self.thresholds, self.teleop, self.controller = control.thresholds, control.teleop, control.controller
+        # A policy rollout (server.deploy) swaps its controller in here between ticks.
+        self.switch = ControllerSwitch(self.controller)
+        self.arm_refused = 0
         # A simulated part advances with the wall clock; real devices need no driver.
         self.driver = RealtimeDriver(st.sim, rate=cfg.sim_rate) if st.sim is not None else None
         rate = cfg.sim_rate if st.sim is not None else 1.0
@@ -82,7 +86,7 @@ class _Rig:
         fresh = self.pipeline.fresh_provider(st.clock, 0.5 * cfg.reflex.stale_after_s)
         self.loop = ControlLoop(
             LoopConfig(period_s=cfg.reflex.period_s, realtime=False, spin_s=0.0, log_path=None),
-            self.controller,
+            self.switch,
             # Half the staleness horizon: a frame period (33 ms) plus a worker delay of up to ~7 ms
             # passes; beyond that the loop processes the waiting frame itself (acquisition module).
             tactile=guarded_tactile(fresh, st),
@@ -91,6 +95,7 @@ class _Rig:
             actuate=self._actuate,
             clock=st.clock,
             sleep=lambda s: time.sleep(s / rate),
+            actuate_arm=self._actuate_arm,
         )  # the loop sleeps station seconds; the driver scales
         if st.simulated("leader"):
             # The virtual leader starts where the follower is, so arming never makes the arm jump.
@@ -115,6 +120,13 @@ class _Rig:
     def _actuate(self, cmd: GripperCommand) -> None:
         self._on_tick()
         self.gripper.send(cmd)
+
+    def _actuate_arm(self, joints_rad: tuple[float, ...]) -> None:
+        # A policy's arm target: range-checked by the follower and refused (counted), never clamped.
+        try:
+            self.station.follower.command_joints(joints_rad)
+        except DeviceError:
+            self.arm_refused += 1
 
     def request_rearm(self) -> None:
         self._rearm = True

@@ -607,6 +607,8 @@ class StationRuntime(RecordingMixin):
                 raise RuntimeConflict("stop or discard the recording before resetting the scene")
             if self._scripted is not None:
                 raise RuntimeConflict("the scripted operator is running")
+            if rig.switch.deploying:
+                raise RuntimeConflict("a policy rollout is running; stop it first")
             if object_name is not None and object_name not in CUPS:
                 raise ValueError(f"unknown object {object_name!r} (known: {', '.join(sorted(CUPS))})")
             self._reset_locked(
@@ -635,6 +637,8 @@ class StationRuntime(RecordingMixin):
             self._refuse_if_estopped("run the scripted operator")
             if self._scripted is not None:
                 raise RuntimeConflict("the scripted operator is already running")
+            if rig.switch.deploying:
+                raise RuntimeConflict("a policy rollout is running; stop it first")
             if record and self._recording is not None:
                 raise RuntimeConflict("a recording is already open; stop it, or run without record")
             if rig.station.world is None or not rig.station.simulated("leader"):
@@ -727,7 +731,7 @@ class StationRuntime(RecordingMixin):
                 st.faults.report(st.leader.name, exc.reason)
                 return
             target = rig.teleop.target(leader)
-            if self._armed and state.enabled and not state.estopped:
+            if self._armed and state.enabled and not state.estopped and not rig.switch.deploying:
                 try:
                     follower.command_joints(target.joints_rad)
                 except DeviceError as exc:
