@@ -23,6 +23,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "server.serve",
     "storage.fsck",
     "storage.index.reindex",
+    "server.train_cli",
 )
 """Dotted names of modules with a ``register(subparsers)`` function, added after the built-ins."""
 

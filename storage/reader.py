@@ -17,11 +17,11 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from storage import layout
-from storage.dataset import load_state, read_json
+from storage.dataset import load_state, read_episode_rows, read_json
 from storage.errors import DatasetError, EpisodeIndexError
 from storage.features import FeatureSpec
 from storage.metadata import EpisodeMetadata
-from storage.tables import table_columns
+from storage.tables import stats_from_row, table_columns
 from storage.video import decode_rgb
 from storage.writer import load_deleted
 
@@ -169,6 +169,11 @@ class DatasetReader:
 
     def active_episode_indices(self) -> list[int]:
         return [i for i in range(self.total_episodes) if i not in self._deleted]
+
+    def episode_stats(self) -> list[dict[str, dict[str, np.ndarray]]]:
+        """Each committed episode's own per-feature stats (``meta/episodes`` ``stats/...`` columns)."""
+        rows = read_episode_rows(self.root, with_stats=True)[: self.total_episodes]
+        return [stats_from_row(row) for row in rows]
 
     def frames(self, episode: int) -> dict[str, np.ndarray]:
         """Every parquet column of the episode: (N,) for scalar features, (N, D) for vectors."""
