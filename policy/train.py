@@ -87,7 +87,10 @@ def to_device(batch: Batch, cfg: PolicyConfig, norm_t: dict[str, torch.Tensor], 
 
 def images_to_tensor(images: np.ndarray, mean: torch.Tensor, std: torch.Tensor, device: torch.device) -> torch.Tensor:
     """(B, H, W, 3) uint8 → (B, 3, H, W) float32, scaled to [0, 1] and mean/std normalized."""
-    x = torch.from_numpy(np.ascontiguousarray(images)).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+    # contiguous(): torch 2.13's CPU conv backward corrupts memory on channels-last-strided input at
+    # small widths (a 4-channel ResNet aborted with "corrupted double-linked list").
+    x = torch.from_numpy(np.ascontiguousarray(images)).to(device).permute(0, 3, 1, 2).contiguous()
+    x = x.float().div_(255.0)
     return (x - mean[None, :, None, None]) / std[None, :, None, None]
 
 
