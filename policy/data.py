@@ -274,7 +274,8 @@ class FrameCache:
         self._maps[(episode, key)] = arr
         return arr
 
-    def _build(self, reader: DatasetReader, episode: int, key: str, path: Path, shape: tuple[int, ...]) -> None:
+    def _build(self, reader: DatasetReader, episode: int, key: str, path: Path,
+               shape: tuple[int, ...]) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         out = np.memmap(tmp, dtype=np.uint8, mode="w+", shape=shape)

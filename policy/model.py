@@ -77,7 +77,8 @@ class DecoderLayer(nn.Module):
         self.cross_attn = nn.MultiheadAttention(d, cfg.n_heads, dropout=cfg.dropout)
         self.linear1, self.linear2 = nn.Linear(d, cfg.dim_feedforward), nn.Linear(cfg.dim_feedforward, d)
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
-        self.dropout, self.dropout1, self.dropout2, self.dropout3 = (nn.Dropout(cfg.dropout) for _ in range(4))
+        drops = [nn.Dropout(cfg.dropout) for _ in range(4)]
+        self.dropout, self.dropout1, self.dropout2, self.dropout3 = drops
         self.activation = nn.ReLU()
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, query_pos: torch.Tensor, memory_pos: torch.Tensor

@@ -54,7 +54,8 @@ class BasicBlock(nn.Module):
         self.bn2 = make_norm(norm, c_out)
         self.downsample: nn.Module | None = None
         if stride != 1 or c_in != c_out:
-            self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), make_norm(norm, c_out))
+            self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False),
+                                            make_norm(norm, c_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         identity = x if self.downsample is None else self.downsample(x)
@@ -78,7 +79,8 @@ class ResNet18Trunk(nn.Module):
         for i, mult in enumerate((1, 2, 4, 8)):
             c_out = width * mult
             stride = 1 if i == 0 else 2
-            layers.append(nn.Sequential(BasicBlock(c_in, c_out, stride, norm), BasicBlock(c_out, c_out, 1, norm)))
+            layers.append(nn.Sequential(BasicBlock(c_in, c_out, stride, norm),
+                                        BasicBlock(c_out, c_out, 1, norm)))
             c_in = c_out
         self.layer1, self.layer2, self.layer3, self.layer4 = layers
         for m in self.modules():

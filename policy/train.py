@@ -82,10 +82,12 @@ def to_device(batch: Batch, cfg: PolicyConfig, norm_t: dict[str, torch.Tensor], 
     state = torch.from_numpy(batch.state).to(device)
     images = [images_to_tensor(batch.images[k], norm_t[f"{k}.mean"], norm_t[f"{k}.std"], device)
               for k in cfg.camera_keys]
-    return state, images, torch.from_numpy(batch.actions).to(device), torch.from_numpy(batch.action_is_pad).to(device)
+    actions = torch.from_numpy(batch.actions).to(device)
+    return state, images, actions, torch.from_numpy(batch.action_is_pad).to(device)
 
 
-def images_to_tensor(images: np.ndarray, mean: torch.Tensor, std: torch.Tensor, device: torch.device) -> torch.Tensor:
+def images_to_tensor(images: np.ndarray, mean: torch.Tensor, std: torch.Tensor,
+                     device: torch.device) -> torch.Tensor:
     """(B, H, W, 3) uint8 → (B, 3, H, W) float32, scaled to [0, 1] and mean/std normalized."""
     # contiguous(): torch 2.13's CPU conv backward corrupts memory on channels-last-strided input at
     # small widths (a 4-channel ResNet aborted with "corrupted double-linked list").
@@ -122,8 +124,9 @@ class ValResult:
 
 
 @torch.no_grad()
-def evaluate(model: ACT, arrays: dict, items: Sequence[tuple[int, int]], cfg: PolicyConfig, norm: Normalization,
-             norm_t: dict[str, torch.Tensor], device: torch.device, batch: int = 32) -> ValResult:
+def evaluate(model: ACT, arrays: dict, items: Sequence[tuple[int, int]], cfg: PolicyConfig,
+             norm: Normalization, norm_t: dict[str, torch.Tensor], device: torch.device,
+             batch: int = 32) -> ValResult:
     was_training = model.training
     model.eval()
     abs_sum = torch.zeros(cfg.action_dim, dtype=torch.float64)
@@ -226,8 +229,8 @@ def _check_resumable(cfg: TrainConfig, saved: dict[str, Any]) -> None:
         raise ConfigError("steps", f"the checkpoint is already at step {saved['step']}")
 
 
-def run_training(cfg: TrainConfig, on_progress: ProgressFn | None = None, *, stream: TextIO | None = sys.stderr
-                 ) -> dict[str, Any]:
+def run_training(cfg: TrainConfig, on_progress: ProgressFn | None = None, *,
+                 stream: TextIO | None = sys.stderr) -> dict[str, Any]:
     """Train one seed into ``cfg.out``; returns the summary (also written to RUN/summary.json)."""
     cfg.validate()
     run_dir = cfg.run_dir
@@ -241,7 +244,8 @@ def run_training(cfg: TrainConfig, on_progress: ProgressFn | None = None, *, str
     if cfg.resume and existing is None and (run_dir / PROGRESS).exists():
         raise RunExistsError(f"{run_dir} has no complete checkpoint to resume from; use a new --out")
     if not cfg.resume and ((run_dir / PROGRESS).exists() or (run_dir / ckpt.CHECKPOINTS).exists()):
-        raise RunExistsError(f"{run_dir} already holds a run; pass --resume to continue it or use a new --out")
+        raise RunExistsError(f"{run_dir} already holds a run; pass --resume to continue it "
+                             "or use a new --out")
     saved = ckpt.read_checkpoint(existing) if cfg.resume and existing is not None else None
     if saved is not None:
         _check_resumable(cfg, saved.config)
@@ -298,8 +302,9 @@ def run_training(cfg: TrainConfig, on_progress: ProgressFn | None = None, *, str
     progress = ProgressWriter(run_dir, cfg.seed, cfg.steps, stream)
     if stream is not None:
         stream.write(f"train: preset {pcfg.preset}, inputs {pcfg.inputs} {list(pcfg.camera_keys)}, "
-                     f"{n_params:,} parameters ({n_params / 1e6:.2f}M), {pcfg.image_height}x{pcfg.image_width} "
-                     f"images, chunk {pcfg.chunk_size}, device {device}, {len(train_eps)} train / "
+                     f"{n_params:,} parameters ({n_params / 1e6:.2f}M), "
+                     f"{pcfg.image_height}x{pcfg.image_width} images, chunk {pcfg.chunk_size}, "
+                     f"device {device}, {len(train_eps)} train / "
                      f"{len(val_eps)} val episodes, frames ready in {cache_s:.1f} s "
                      f"({cache.decoded_frames} decoded)\n")
 
@@ -349,7 +354,8 @@ def run_training(cfg: TrainConfig, on_progress: ProgressFn | None = None, *, str
                 n = max(window["n"], 1)
                 per_step = (time.perf_counter() - loop_start) / max(steps_here, 1)
                 last_record = {
-                    "step": step, "total_steps": cfg.steps, "loss": window["loss"] / n, "l1": window["l1"] / n,
+                    "step": step, "total_steps": cfg.steps, "loss": window["loss"] / n,
+                    "l1": window["l1"] / n,
                     "kl": window["kl"] / n, "dyn": window["dyn"] / n if cfg.dyn_loss > 0 else None,
                     "val_l1": val.l1 if val else None,
                     "val_gripper_mae_mm": val.gripper_mae_mm if val else None,
@@ -375,9 +381,10 @@ def run_training(cfg: TrainConfig, on_progress: ProgressFn | None = None, *, str
     final_val = last_val if last_val is not None else evaluate(model, val_arrays, val_items, pcfg, norm,
                                                                 norm_t, device)
     summary = {
-        "preset": pcfg.preset, "inputs": pcfg.inputs, "camera_keys": list(pcfg.camera_keys), "seed": cfg.seed,
-        "steps": cfg.steps, "batch": cfg.batch, "dyn_loss": cfg.dyn_loss, "parameters": n_params,
-        "device": str(device), "image_hw": [pcfg.image_height, pcfg.image_width], "chunk_size": pcfg.chunk_size,
+        "preset": pcfg.preset, "inputs": pcfg.inputs, "camera_keys": list(pcfg.camera_keys),
+        "seed": cfg.seed, "steps": cfg.steps, "batch": cfg.batch, "dyn_loss": cfg.dyn_loss,
+        "parameters": n_params, "device": str(device), "image_hw": [pcfg.image_height, pcfg.image_width],
+        "chunk_size": pcfg.chunk_size,
         "train": {k: last_record[k] for k in ("loss", "l1", "kl", "dyn")} if last_record else None,
         "initial_val_l1": initial_val, "val_l1": final_val.l1,
         "val_l1_ratio": (final_val.l1 / initial_val) if initial_val else None,

@@ -35,8 +35,9 @@ def build_config(args: argparse.Namespace, seed: int) -> Any:
     from policy.config import TrainConfig, apply_overrides, preset
 
     policy, optim, default_batch = preset(args.preset, args.inputs)
-    cfg = TrainConfig(dataset=args.dataset, out=args.out, steps=args.steps, seed=seed, selection=args.selection,
-                      data_dir=args.data_dir, db_url=args.db, policy=policy, optim=optim,
+    cfg = TrainConfig(dataset=args.dataset, out=args.out, steps=args.steps, seed=seed,
+                      selection=args.selection, data_dir=args.data_dir, db_url=args.db, policy=policy,
+                      optim=optim,
                       dyn_loss=args.dyn_loss, batch=args.batch or default_batch, device=args.device,
                       resume=args.resume, cache_dir=args.cache_dir, threads=args.threads)
     for name in ("val_every", "ckpt_every"):
@@ -77,7 +78,8 @@ def register(subparsers: Any) -> None:
         description="Train ACT on a station dataset. RUN = --out (one seed) or OUT/seed-<S> (--seeds). "
         "Writes RUN/progress.jsonl, RUN/checkpoints/step-XXXXXXXX/ (safetensors, config, normalization, "
         "dataset fingerprint, train state) and RUN/summary.json.")
-    p.add_argument("--dataset", required=True, help="dataset path, or a name under DATA_DIR/datasets or in the index")
+    p.add_argument("--dataset", required=True,
+                   help="dataset path, or a name under DATA_DIR/datasets or in the index")
     p.add_argument("--selection", type=int, help="a screened selection id from the index (its episodes only)")
     p.add_argument("--preset", choices=("cpu", "paper"), default="cpu",
                    help="cpu: small, 96x128 (trains on 2 cores); paper: the paper's 18M ACT at 480x640")

@@ -54,7 +54,8 @@ def test_normalization_comes_from_the_training_episodes_stats(dataset: Path) -> 
     actions = np.concatenate([reader.frames(e)["action"] for e in (0, 2)])
     np.testing.assert_allclose(norm.action_mean, actions.mean(0), rtol=1e-5, atol=1e-6)
     front = reader.stats["observation.images.front"]
-    np.testing.assert_allclose(norm.image_mean["observation.images.front"], np.ravel(front["mean"]), rtol=1e-6)
+    np.testing.assert_allclose(norm.image_mean["observation.images.front"], np.ravel(front["mean"]),
+                               rtol=1e-6)
     assert set(norm.image_mean) == set(cfg.camera_keys)
 
 
@@ -92,7 +93,8 @@ def test_batches_pad_past_the_episode_end(dataset: Path, tmp_path: Path) -> None
     np.testing.assert_array_equal(s1.actions, s2.actions)
 
 
-def test_a_tactile_free_policy_never_reads_a_tactile_stream(dataset: Path, tmp_path: Path, monkeypatch) -> None:
+def test_a_tactile_free_policy_never_reads_a_tactile_stream(dataset: Path, tmp_path: Path,
+                                                            monkeypatch) -> None:
     reader = DatasetReader(dataset)
     read: list[str] = []
     original = DatasetReader.video_frames
@@ -116,7 +118,7 @@ def test_clear_errors_for_unusable_datasets(dataset: Path, tmp_path: Path) -> No
     no_tactile = write_dataset(tmp_path / "no-tactile", lengths=(6, 6), tactile_video=False)
     reader = DatasetReader(no_tactile)
     check_dataset(reader, tiny_policy(), [0, 1])
-    with pytest.raises(DataError, match="lacks the video stream 'observation.images.tactile_left'"):
+    with pytest.raises(DataError, match=r"lacks the video stream 'observation\.images\.tactile_left'"):
         check_dataset(reader, tiny_policy("rgb+tactile"), [0, 1])
     with pytest.raises(DataError, match=r"'observation.state' has shape \(7,\), the policy needs \(6,\)"):
         check_dataset(reader, dataclasses.replace(tiny_policy(), state_dim=6), [0, 1])

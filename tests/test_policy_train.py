@@ -68,7 +68,8 @@ def test_same_seed_same_curve_and_resume_continues_it(dataset: Path, tmp_path: P
     assert {p.name for p in ckpt.iterdir()} == {"model.safetensors", "config.json", "normalization.json",
                                                  "dataset.json", "train_state.pt"}
     with pytest.raises(Exception, match="batch differs"):
-        run_training(tiny_train(dataset, part, cache, steps=14, dyn_loss=0.1, batch=2, resume=True), stream=None)
+        run_training(tiny_train(dataset, part, cache, steps=14, dyn_loss=0.1, batch=2, resume=True),
+                     stream=None)
     longer = run_training(tiny_train(dataset, part, cache, steps=14, dyn_loss=0.1, resume=True), stream=None)
     assert longer["steps"] == 14 and curve(part)[-1][0] == 14  # a finished run can be extended
 
@@ -122,12 +123,14 @@ def test_train_command_end_to_end_and_a_fresh_process_predicts_the_same_chunk(da
               "obs = np.load(sys.argv[2], allow_pickle=True).item(); "
               "np.save(sys.argv[3], load_policy(sys.argv[1]).predict_chunk(obs))")
     fresh = subprocess.run([sys.executable, "-c", script, str(out / "seed-5"), str(tmp_path / "obs.npy"),
-                            str(tmp_path / "chunk.npy")], capture_output=True, text=True, env=env, timeout=300)
+                            str(tmp_path / "chunk.npy")],
+                           capture_output=True, text=True, env=env, timeout=300)
     assert fresh.returncode == 0, fresh.stderr
     np.testing.assert_array_equal(np.load(tmp_path / "chunk.npy"), here)
 
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
-    assert again.returncode == 2 and "--resume" in again.stderr and len(again.stderr.strip().splitlines()) == 1
+    assert again.returncode == 2 and "--resume" in again.stderr
+    assert len(again.stderr.strip().splitlines()) == 1
     bad = subprocess.run([sys.executable, "-m", "server.cli", "train", "--dataset", str(tmp_path / "nope"),
                           "--steps", "3", "--seed", "1", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, env=env, timeout=300)
@@ -139,8 +142,8 @@ def test_missing_tactile_streams_fail_before_anything_is_written(tmp_path: Path)
     plain = write_dataset(tmp_path / "plain", lengths=(6, 7), tactile_video=False)
     cfg = tiny_train(plain, tmp_path / "run", tmp_path / "cache")
     tactile = dataclasses.replace(cfg, policy=dataclasses.replace(
-        cfg.policy, inputs="rgb+tactile", camera_keys=cfg.policy.camera_keys + (
-            "observation.images.tactile_left", "observation.images.tactile_right")))
+        cfg.policy, inputs="rgb+tactile", camera_keys=(
+            *cfg.policy.camera_keys, "observation.images.tactile_left", "observation.images.tactile_right")))
     from policy.data import DataError
 
     with pytest.raises(DataError, match="tactile_left"):
