@@ -14,8 +14,9 @@ Figures:
    run's ``summary.json`` (``--experiment-run RUN``; the run is ``reflex-station train`` on 30
    simulated reflex episodes) or run here (``--experiment-dataset PATH --experiment-steps N``).
 
-Usage: python benchmarks/bench_train.py [--dataset PATH] [--threads 1,0] [--repeat 5]
-       [--device auto|cpu|cuda] [--experiment-run RUN] [--experiment-dataset PATH --experiment-steps N]
+Usage: python benchmarks/bench_train.py [--dataset PATH] [--max-episodes N] [--threads 1,0] [--repeat 5]
+       [--skip-paper] [--device auto|cpu|cuda] [--experiment-run RUN]
+       [--experiment-dataset PATH --experiment-steps N]
 Without ``--dataset`` two simulated reflex episodes are collected into a temporary directory. The
 median of ``--repeat`` timed steps is reported after one warm-up step.
 """
@@ -77,10 +78,10 @@ def step_time(name: str, batch: int, threads: int, repeat: int, device: torch.de
             "samples_per_s": round(batch / s, 2)}
 
 
-def data_loading(dataset: Path) -> dict:
+def data_loading(dataset: Path, max_episodes: int | None) -> dict:
     cfg, _, _ = preset("cpu")
     reader = DatasetReader(dataset)
-    episodes = reader.active_episode_indices()
+    episodes = reader.active_episode_indices()[:max_episodes]
     with tempfile.TemporaryDirectory() as tmp:
         cache = FrameCache(Path(tmp), cfg.image_height, cfg.image_width)
         t0 = time.perf_counter()
@@ -130,6 +131,7 @@ def main() -> int:
     ap.add_argument("--experiment-dataset", type=Path)
     ap.add_argument("--experiment-steps", type=int, default=2000)
     ap.add_argument("--skip-paper", action="store_true", help="skip the paper preset on the CPU")
+    ap.add_argument("--max-episodes", type=int, help="data loading: only the first N episodes")
     args = ap.parse_args()
     ref = measure_reference()
     print(ref.line())
@@ -163,7 +165,7 @@ def main() -> int:
         print("no CUDA device: the paper preset's GPU step time is not measured here")
     with tempfile.TemporaryDirectory() as tmp:
         dataset = args.dataset or collect_small(Path(tmp))
-        d = data_loading(dataset)
+        d = data_loading(dataset, args.max_episodes)
         print(f"data loading at {d['resolution'][0]}x{d['resolution'][1]}, {d['episodes']} episodes: "
               f"no cache (PyAV decode + resize) {d['uncached_frames_per_s']:.0f} frames/s; from the cache "
               f"{d['cached_frames_per_s']:.0f} frames/s ({d['cached_over_uncached']}x); a batch of 8 "

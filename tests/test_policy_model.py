@@ -53,6 +53,9 @@ def test_cpu_preset_shapes_and_cvae_training_path() -> None:
     assert tactile.camera_keys[-2:] == TACTILE_CAMERAS and tactile.uses_tactile and not cfg.uses_tactile
     with pytest.raises(ValueError, match="camera tensors"):
         model(state, images[:1])
+    four = tiny_policy("rgb+tactile")
+    st, imgs, _ = _inputs(four, 2)
+    assert len(imgs) == 4 and ACT(four).eval()(st, imgs)[0].shape == (2, four.chunk_size, 7)
 
 
 def test_cvae_ignores_padded_actions() -> None:
