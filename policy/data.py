@@ -80,13 +80,22 @@ def _default_url(data_dir: Path) -> str:
     return default_url(data_dir)
 
 
+def _index(url: str) -> Any:  # an IndexDB, opened without migrating
+    from storage.index.db import IndexDatabaseError
+    from storage.index.schema import open_index
+
+    try:
+        return open_index(url, migrate=False)
+    except IndexDatabaseError as exc:
+        raise DataError(f"index {url}: {exc}") from exc
+
+
 def _root_from_index(name: str, url: str) -> Path | None:
     from sqlalchemy import select
 
     from storage.index.models import Dataset
-    from storage.index.schema import open_index
 
-    with open_index(url, migrate=False) as db, db.session() as s:
+    with _index(url) as db, db.session() as s:
         rows = s.scalars(select(Dataset).where(Dataset.name == name)).all()
     if len(rows) > 1:
         raise DataError(f"dataset name {name!r} is ambiguous in the index: "
@@ -100,9 +109,8 @@ def _selection_episodes(selection: int, root: Path, url: str, active: set[int]) 
     from storage.index.adjudication import CuratedSelection
     from storage.index.models import Dataset, Episode
     from storage.index.reindex import root_key
-    from storage.index.schema import open_index
 
-    with open_index(url, migrate=False) as db, db.session() as s:
+    with _index(url) as db, db.session() as s:
         sel = s.get(CuratedSelection, selection)
         if sel is None:
             raise DataError(f"selection {selection} not found in the index {url}")

@@ -378,6 +378,9 @@ def run_training(cfg: TrainConfig, on_progress: ProgressFn | None = None, *,
     finally:
         progress.close()
 
+    if last_record is None:  # resumed at its last step: the curve's last line is on disk
+        lines = (run_dir / PROGRESS).read_text(encoding="utf-8").splitlines()
+        last_record = json.loads(lines[-1]) if lines else None
     final_val = last_val if last_val is not None else evaluate(model, val_arrays, val_items, pcfg, norm,
                                                                 norm_t, device)
     summary = {

@@ -173,3 +173,8 @@ def test_dataset_by_name_and_a_screened_selection_from_the_index(dataset: Path, 
     assert src.root == dataset.resolve() and src.episodes == (1, 3) and src.selection_id == sel_id
     with pytest.raises(DataError, match="selection 999 not found"):
         resolve_source(str(dataset), db_url=url, selection=999)
+
+
+def test_a_missing_index_is_a_data_error(dataset: Path, tmp_path: Path) -> None:
+    with pytest.raises(DataError, match="index"):
+        resolve_source(str(dataset), db_url=f"sqlite:///{tmp_path / 'absent' / 'index.sqlite'}", selection=1)
