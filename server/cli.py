@@ -26,6 +26,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "storage.fsck",
     "storage.index.reindex",
     "policy.deploy.evaluate",
+    "server.train_cli",
 )
 """Dotted names of modules with a ``register(subparsers)`` function, added after the built-ins."""
 
