@@ -99,9 +99,21 @@ class EvaluateStep:
     conditions: tuple[Condition, ...] = (Condition.ID, Condition.OOD, Condition.DISTURBANCE)
     arbiter: tuple[bool, ...] = (False, True)  # policy-only and policy + arbiter
     seed: int = 1000  # trial i uses scene seed seed + i for every policy and gripper mode
+    schedule: str = "act"  # act: 15 Hz + temporal ensembling; pi05: 10-step chunk at 20 Hz
+    duration_s: float = 20.0  # longest trial, simulated seconds
+    # Arbiter thresholds on the policy's gripper output, placed relative to the gripper opening the
+    # reflex demonstrations actually hold the cup at (a reflex-data policy predicts that opening):
+    # close intent below hold + 4 mm (three times the cpu policy's 1.25 mm validation gripper
+    # error), open intent above hold + 10 mm (still below the 70 mm open position).
+    g_close_margin_mm: float = 4.0
+    g_open_margin_mm: float = 10.0
 
     def validate(self) -> None:
         require(self.trials >= 1, "trials", "must be >= 1")
+        require(self.schedule in ("act", "pi05"), "schedule", "must be 'act' or 'pi05'")
+        require(self.duration_s > 0, "duration_s", "must be > 0")
+        require(0 < self.g_close_margin_mm < self.g_open_margin_mm, "g_open_margin_mm",
+                "must be larger than g_close_margin_mm (> 0)")
         require(len(self.conditions) > 0, "conditions", "name at least one condition")
         require(len(self.arbiter) > 0, "arbiter", "name at least one gripper mode")
         require(self.seed >= 0, "seed", "must be >= 0")
@@ -135,7 +147,9 @@ def quick_plan() -> ExperimentPlan:
         collect=CollectStep(reflex_episodes=3, manual_episodes=4),
         pools=PoolStep(visual_n=1, contact_n=2),
         train=TrainStep(steps=10, batch=2),
-        evaluate=EvaluateStep(trials=2, conditions=(Condition.ID,)),
+        # One paired trial per policy and gripper mode on the pi05 schedule (2 queries/s instead of
+        # 15): the chain, not the figures, is what the quick plan checks.
+        evaluate=EvaluateStep(trials=1, conditions=(Condition.ID,), schedule="pi05", duration_s=12.0),
     )
 
 

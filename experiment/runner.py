@@ -28,11 +28,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from controller.config_loader import to_mapping
-from experiment.metrics import PAPER_BAND, TeacherBand, band_mean_sd, band_p10_p90, episode_regime
+from experiment.metrics import (
+    PAPER_BAND,
+    STABLE_HOLD_STATES,
+    TeacherBand,
+    band_mean_sd,
+    band_p10_p90,
+    episode_regime,
+)
 from experiment.plan import Condition, ExperimentPlan, Labeling, Variant
 from experiment.report import ReportInput, TrialRecord, write_report
 from experiment.rollouts import regime_of_episode, stable_hold_fn_min
@@ -233,6 +241,7 @@ class Experiment:
                                            contact.selected_episode_ids)
             ids = {"visual": visual_row.id, "contact": contact_row.id}
         return {"band": _band_json(band), "band_p10_p90": _band_json(p1090) if p1090 else None,
+                "hold_opening_mm": _hold_opening_mm(reflex, stable),
                 "stable_reflex_episodes": stable, "selections": ids,
                 "visual_selected": visual.selected_episode_indices,
                 "contact_selected": contact.selected_episode_indices}
@@ -300,9 +309,19 @@ class Experiment:
             self.run(["evaluate", "--checkpoint", str(self._run_dir(variant, seed)),
                       "--trials", str(e.trials - have), "--condition", condition.value,
                       "--arbiter", "on" if arbiter else "off", "--seed", str(e.seed + have),
-                      "--out", str(self.data_dir), "--dataset", name], self._log(f"evaluate-{name}"))
+                      "--schedule", e.schedule, "--duration-s", str(e.duration_s),
+                      *self._arbiter_thresholds(), "--out", str(self.data_dir), "--dataset", name],
+                     self._log(f"evaluate-{name}"))
         self._label_datasets(names)
         return {"datasets": names}
+
+    def _arbiter_thresholds(self) -> list[str]:
+        hold = (self.record("pools") or {}).get("hold_opening_mm")
+        if hold is None:  # no stable reflex hold measured: the controller's own defaults
+            return []
+        e = self.plan.evaluate
+        return ["--g-close-mm", f"{hold + e.g_close_margin_mm:.2f}",
+                "--g-open-mm", f"{hold + e.g_open_margin_mm:.2f}"]
 
     def valid_evaluate(self, rec: dict[str, Any]) -> bool:
         return all(self._episodes(n) >= self.plan.evaluate.trials for n in rec.get("datasets", []))
@@ -352,6 +371,17 @@ class Experiment:
 
     def valid_report(self, rec: dict[str, Any]) -> bool:
         return False  # always rebuilt: cheap, and it must reflect the latest labels
+
+
+def _hold_opening_mm(reader: DatasetReader, episodes: Sequence[int]) -> float | None:
+    """Median follower gripper opening over the stable-hold frames of the given episodes."""
+    values = []
+    for episode in episodes:
+        frames = reader.frames(episode)
+        states = reader.decode_enum("reflex.state", frames["reflex.state"])
+        grip = frames["observation.state"][:, 6]
+        values += [float(g) for g, st in zip(grip, states, strict=True) if st in STABLE_HOLD_STATES]
+    return float(np.median(values)) if values else None
 
 
 def _band_json(band: TeacherBand) -> dict[str, Any]:
