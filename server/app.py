@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
@@ -24,8 +26,17 @@ from controller.config_loader import ConfigError
 from controller.hardware.interfaces import DeviceError
 from server.api.deps import staff
 from server.api.labeling import LabelingConfig
-from server.auth import USERS_FILE, AuthError, AuthPolicy, Principal, UserStore
+from server.auth import (
+    SESSION_KEY_FILE,
+    USERS_FILE,
+    AuthError,
+    AuthPolicy,
+    Principal,
+    SessionSigner,
+    UserStore,
+)
 from server.runtime import STREAM_NAMES, RuntimeConfig, RuntimeConflict, StationRuntime
+from server.security import GuardConfig, RequestGuard
 from server.streams import CameraStreams, StreamConfig
 from server.viewer import Viewer3D, ViewerConfig, runtime_source
 
@@ -36,7 +47,8 @@ WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 @dataclass(frozen=True, slots=True)
 class ServerSettings:
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
-    auth_required: bool = False
+    guard: GuardConfig = field(default_factory=GuardConfig)
+    """Host/Origin checks and the request-size limit (``server.security``); auth is always on."""
     streams: StreamConfig = field(default_factory=StreamConfig)
     labeling: LabelingConfig = field(default_factory=LabelingConfig)
     viewer: ViewerConfig = field(default_factory=ViewerConfig)
@@ -49,6 +61,23 @@ def _conflict(_req: Request, exc: Exception) -> JSONResponse:
 
 def _bad_request(_req: Request, exc: Exception) -> JSONResponse:
     return JSONResponse({"detail": str(exc)}, status_code=400)
+
+
+def _printable(value: Any) -> Any:
+    """A JSON-encodable copy of a validation error (a lone surrogate in the input is escaped)."""
+    if isinstance(value, str):
+        return value.encode("utf-8", "backslashreplace").decode("utf-8")
+    if isinstance(value, dict):
+        return {_printable(k): _printable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_printable(v) for v in value]
+    if value is None or isinstance(value, bool | int | float):
+        return value
+    return _printable(str(value))
+
+
+def _invalid(_req: Request, exc: Exception) -> JSONResponse:
+    return JSONResponse({"detail": _printable(jsonable_encoder(exc.errors()))}, status_code=422)
 
 
 def create_app(
@@ -90,19 +119,21 @@ def create_app(
         description="Operator console API: session, gripper, recording, episodes, simulated scene.",
     )
     data_dir = Path(settings.runtime.data_dir)
-    app.state.auth = AuthPolicy(settings.auth_required, UserStore(data_dir / USERS_FILE))
+    app.state.auth = AuthPolicy(UserStore(data_dir / USERS_FILE), SessionSigner(data_dir / SESSION_KEY_FILE))
+    app.add_middleware(RequestGuard, config=settings.guard.validate())
     app.state.settings = settings
     for exc_type in (RuntimeConflict, DeviceError):
         app.add_exception_handler(exc_type, _conflict)
     for exc_type in (ValueError, ConfigError, AuthError):
         app.add_exception_handler(exc_type, _bad_request)
+    app.add_exception_handler(RequestValidationError, _invalid)
     _storage_handlers(app)
 
-    from server.api import admin, episodes, labeling, station
+    from server.api import admin, episodes, labeling, login, station
     from server.api import streams as stream_api
     from server.ws import router as ws_router
 
-    for module in (station, episodes, stream_api, labeling, admin):
+    for module in (station, episodes, stream_api, labeling, admin, login):
         app.include_router(module.router, prefix="/api")
     labeling.install(app, settings)
     app.include_router(ws_router)
@@ -122,6 +153,10 @@ def create_app(
     @app.get("/console", include_in_schema=False)
     def console() -> FileResponse:
         return FileResponse(WEB_DIR / "console.html", headers={"Cache-Control": "no-cache"})
+
+    @app.get("/login", include_in_schema=False)
+    def login_page() -> FileResponse:
+        return FileResponse(WEB_DIR / "login.html", headers={"Cache-Control": "no-store"})
 
     return app
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import os
 from pathlib import Path
 from typing import Any
 
@@ -14,23 +15,19 @@ DEFAULT_DATA_DIR = "station-data"
 
 def _serve(args: argparse.Namespace) -> int:
     from controller.config_loader import ConfigError
-    from server.auth import USERS_FILE, UserStore, check_bind
+    from server.auth import OWNER_NAME, USERS_FILE, AuthError, UserStore, is_loopback
 
-    problem = check_bind(args.host, args.auth)
-    if problem:
-        return fail("serve", problem)
     data_dir = Path(args.data_dir)
-    if args.auth:
-        try:
-            users = UserStore(data_dir / USERS_FILE).list()
-        except ValueError as exc:
-            return fail("serve", str(exc))
-        if not users:
-            return fail(
-                "serve",
-                f"--auth is on but {data_dir / USERS_FILE} has no users; create one with "
-                f"`reflex-station users add NAME --role operator --data-dir {data_dir}`",
-            )
+    # Everything the station writes (index, keys, datasets, step logs) is for this user only.
+    os.umask(0o077)
+    store = UserStore(data_dir / USERS_FILE)
+    try:
+        owner_token = store.ensure_owner()
+        names = [p.name for p in store.principals()]
+        login_name = OWNER_NAME if OWNER_NAME in names else None
+        code = store.issue_login_code(login_name) if login_name else None
+    except (AuthError, OSError) as exc:
+        return fail("serve", str(exc))
     try:
         settings = _settings(args)
     except (ConfigError, OSError, ValueError) as exc:
@@ -47,11 +44,19 @@ def _serve(args: argparse.Namespace) -> int:
     # the tactile metrics past the reflex's staleness horizon.
     gc.collect()
     gc.freeze()
-    print(
-        f"Reflex Station console: http://{args.host}:{args.port}/console  (data: {data_dir.resolve()}, "
-        f"auth {'on' if args.auth else 'off: loopback local operator'})",
-        flush=True,
-    )
+    shown = "127.0.0.1" if args.host in ("0.0.0.0", "::", "") else args.host
+    base = f"http://{shown if ':' not in shown else f'[{shown}]'}:{args.port}"
+    print(f"Reflex Station console: {base}/console  (data: {data_dir.resolve()})", flush=True)
+    if owner_token is not None:
+        print(f"created user {OWNER_NAME!r} (operator, admin); its token, shown once: {owner_token}",
+              flush=True)
+    if code is not None:
+        print(f"sign in (one-time link, valid 24 h): {base}/login#code={code}", flush=True)
+    else:
+        print("sign in: `reflex-station users login NAME` prints a one-time link", flush=True)
+    if not is_loopback(args.host):
+        print(f"warning: listening on {args.host} over plain HTTP; sessions and tokens cross the network "
+              "unencrypted", flush=True)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, ws="websockets-sansio")
     return EXIT_OK
 
@@ -66,7 +71,15 @@ def _settings(args: argparse.Namespace) -> Any:
 
         station_kwargs["station"] = load_station_config(args.config)
     runtime = RuntimeConfig(data_dir=Path(args.data_dir), on_stop=OnStop(args.on_stop), **station_kwargs)
-    return ServerSettings(runtime=runtime, auth_required=args.auth, viewer=_viewer_config(args))
+    from server.auth import is_loopback
+    from server.security import GuardConfig
+
+    hosts = tuple(getattr(args, "allowed_host", None) or ())
+    if not is_loopback(args.host) and args.host not in ("0.0.0.0", "::", ""):
+        hosts += (args.host,)
+    origins = tuple(getattr(args, "allowed_origin", None) or ())
+    guard = GuardConfig(allowed_hosts=hosts, allowed_origins=origins)
+    return ServerSettings(runtime=runtime, guard=guard.validate(), viewer=_viewer_config(args))
 
 
 def _viewer_config(args: argparse.Namespace) -> Any:
@@ -89,8 +102,12 @@ def _users(args: argparse.Namespace) -> int:
     try:
         if args.users_command == "add":
             token = store.add(args.name, args.role)
-            print(f"created {args.role} {args.name!r}; token (shown once, store it safely):")
+            print(f"created {'+'.join(args.role)} {args.name!r}; token (shown once, store it safely):")
             print(token)
+        elif args.users_command == "login":
+            code = store.issue_login_code(args.name)
+            print(f"one-time sign-in link for {args.name!r} (valid 24 h): "
+                  f"http://127.0.0.1:{args.port}/login#code={code}")
         elif args.users_command == "remove":
             store.remove(args.name)
             print(f"removed {args.name!r}")
@@ -107,7 +124,8 @@ def register(subparsers: Any) -> None:
         "serve",
         help="run the station server and operator console (simulated station by default)",
         description="Start the station runtime (devices, 25 Hz reflex loop, recorder) and the web console. "
-        "Binds 127.0.0.1 by default; any other address requires --auth.",
+        "Binds 127.0.0.1 by default. Authentication is always on: the first start creates the user "
+        "'owner' (operator and admin) and every start prints a one-time sign-in link.",
     )
     serve.add_argument("--config", help="station TOML (devices, limits, simulation); default: all simulated")
     serve.add_argument(
@@ -122,9 +140,15 @@ def register(subparsers: Any) -> None:
         help="3D view (viser) port, always on 127.0.0.1 (default: --port + 1; 0 disables it)",
     )
     serve.add_argument(
-        "--auth",
-        action="store_true",
-        help="require a token on every request (mandatory on a non-loopback --host)",
+        "--auth", action="store_true", help="accepted for old scripts: authentication is always on"
+    )
+    serve.add_argument(
+        "--allowed-host", action="append", metavar="NAME",
+        help="another Host name the station answers to (besides loopback and --host); repeatable",
+    )
+    serve.add_argument(
+        "--allowed-origin", action="append", metavar="URL",
+        help="another browser origin (scheme://host:port) allowed to change state; repeatable",
     )
     serve.add_argument(
         "--on-stop",
@@ -146,8 +170,13 @@ def register(subparsers: Any) -> None:
     sub = users.add_subparsers(dest="users_command", metavar="ACTION", required=True)
     add = sub.add_parser("add", help="create a user and print its token once")
     add.add_argument("name")
-    add.add_argument("--role", required=True, choices=("operator", "annotator", "admin"))
+    add.add_argument("--role", required=True, action="append", choices=("operator", "annotator", "admin"),
+                     help="repeat to combine operator and admin (an annotator holds no other role)")
     add.add_argument("--data-dir", default=argparse.SUPPRESS, help="(may also be given here)")
+    login = sub.add_parser("login", help="print a one-time sign-in link for a user's browser")
+    login.add_argument("name")
+    login.add_argument("--port", type=int, default=8000, help="the station's port (default: %(default)s)")
+    login.add_argument("--data-dir", default=argparse.SUPPRESS)
     rm = sub.add_parser("remove", help="delete a user (its token stops working)")
     rm.add_argument("name")
     rm.add_argument("--data-dir", default=argparse.SUPPRESS)

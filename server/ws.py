@@ -160,26 +160,39 @@ class TelemetryPump:
             sub.close()
 
 
+FIRST_MESSAGE_TIMEOUT_S = 5.0
+
+
 async def _authorize(ws: WebSocket) -> bool:
+    """Accept, then sign in by the session cookie or ``Authorization`` header, else by a first message
+    ``{"token": "..."}`` within 5 s. Refusals are close codes (4401 no/invalid credential, 4403 an
+    annotator), which a browser can read, unlike a refused handshake's HTTP status."""
+    from server.auth import SESSION_COOKIE, bearer
+    from server.security import WS_FORBIDDEN, WS_UNAUTHENTICATED
+
+    await ws.accept()
     policy = ws.app.state.auth
-    principal = policy.resolve(ws.query_params.get("token") or _bearer(ws.headers.get("authorization")))
+    principal = policy.resolve(bearer(ws.headers.get("authorization")), ws.cookies.get(SESSION_COOKIE))
     if principal is None:
-        await ws.close(code=4401, reason="authentication required: pass ?token=")
+        try:
+            first = json.loads(await asyncio.wait_for(ws.receive_text(), FIRST_MESSAGE_TIMEOUT_S))
+            token = first.get("token") if isinstance(first, dict) else None
+            principal = policy.resolve(token) if isinstance(token, str) and len(token) <= 200 else None
+        except (TimeoutError, ValueError, KeyError, WebSocketDisconnect, RuntimeError):
+            principal = None
+    if principal is None:
+        await ws.close(code=WS_UNAUTHENTICATED, reason="authentication required: session cookie, "
+                       "Authorization header or a first message {\"token\": ...}")
         return False
-    if principal.role is Role.ANNOTATOR:  # live session details would unblind labeling
-        await ws.close(code=4403, reason="annotators cannot watch the live station")
+    if principal.has(Role.ANNOTATOR):  # live session details would unblind labeling
+        await ws.close(code=WS_FORBIDDEN, reason="annotators cannot watch the live station")
         return False
     return True
 
 
-def _bearer(header: str | None) -> str | None:
-    if header and header.lower().startswith("bearer "):
-        return header[7:].strip()
-    return None
-
-
 async def _drain(ws: WebSocket) -> None:
-    # Reading is what notices a client that went away; messages from the client are ignored.
+    # Reading is what notices a client that went away; messages from the client (e.g. a first-message
+    # token sent although the cookie signed it in) are ignored.
     while True:
         await ws.receive_text()
 
@@ -189,7 +202,6 @@ async def telemetry(ws: WebSocket) -> None:
     """Streams telemetry samples at the loop rate; a slow client gets the newest sample only."""
     if not await _authorize(ws):
         return
-    await ws.accept()
     pump: TelemetryPump = ws.app.state.telemetry
     reader = asyncio.create_task(_drain(ws))
     version = 0
@@ -214,10 +226,10 @@ async def video(ws: WebSocket) -> None:
     streams = ws.app.state.streams
     wanted = [s for s in (ws.query_params.get("streams") or "front,wrist").split(",") if s]
     unknown = [s for s in wanted if s not in streams.encoders]
-    if unknown or not wanted:
-        await ws.close(code=4400, reason=f"unknown streams {unknown}; known: {sorted(streams.encoders)}")
+    if unknown or not wanted or len(wanted) > len(streams.encoders):
+        reason = f"unknown streams {unknown}; known: {sorted(streams.encoders)}"
+        await ws.close(code=4400, reason=reason[:120])
         return
-    await ws.accept()
     encoders = [streams.encoders[s] for s in wanted]
     reader = asyncio.create_task(_drain(ws))
     sent = {e.name: 0 for e in encoders}

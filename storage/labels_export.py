@@ -97,14 +97,30 @@ def export_rows(
     return rows
 
 
+FORMULA_PREFIXES = ("=", "+", "-", "@", "\t", "\r")
+"""Cells a spreadsheet would run as a formula (OWASP "CSV injection")."""
+
+
+def csv_cell(value: Any) -> Any:
+    """A cell value safe to open in a spreadsheet: text that starts like a formula gets a leading
+    ``'`` (which spreadsheets show as text). Numbers stay numbers (``-0.5`` is no formula)."""
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str) and value.startswith(FORMULA_PREFIXES):
+        return "'" + value
+    return value
+
+
 def to_csv(rows: Sequence[LabelRow]) -> str:
-    """CSV with a header; booleans as true/false, unknown values as empty cells."""
+    """CSV with a header; booleans as true/false, unknown values as empty cells, formula-like text
+    neutralized (``csv_cell``)."""
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow(FIELDS)
     for row in rows:
-        writer.writerow(["" if v is None else ("true" if v is True else "false" if v is False else v)
-                         for v in astuple(row)])
+        writer.writerow([csv_cell(v) for v in astuple(row)])
     return out.getvalue()
 
 

@@ -355,12 +355,19 @@ class DatasetWriter:
             staging = layout.staging_episode_dir(self.root, index)
             if staging.exists():
                 raise NeedsRepairError(f"{staging} exists: run `reflex-station fsck {self.root} --repair`")
+            # Everything that can refuse the episode (e.g. metadata that is no UTF-8 text) is checked
+            # before staging exists: a refused start leaves nothing behind.
+            try:
+                record_bytes = dumps_json(recording_record(
+                    episode_index=index, task=task, metadata=meta_json, fps=self.fps,
+                    video=_video_json(self.video), started_wall_s=self._wall()))
+            except (TypeError, ValueError) as exc:
+                raise DatasetError(f"episode metadata cannot be stored: {exc}") from exc
             try:
                 make_dirs(staging)
-                record = recording_record(episode_index=index, task=task, metadata=meta_json, fps=self.fps,
-                                          video=_video_json(self.video), started_wall_s=self._wall())
-                (staging / RECORDING).write_bytes(dumps_json(record))
+                (staging / RECORDING).write_bytes(record_bytes)
             except OSError as exc:
+                shutil.rmtree(staging, ignore_errors=True)
                 raise storage_error(exc, f"creating {staging}") from exc
             encoders: dict[str, StreamEncoder] = {}
             stats: dict[str, ImageStats] = {}

@@ -53,7 +53,7 @@ class AdjudicateBody(Strict):
 
 class PoolBody(Strict):
     dataset_id: int = Field(ge=1, le=2**63 - 1)
-    episode_indices: list[Annotated[int, Field(ge=0)]] | None = Field(None, max_length=100_000)
+    episode_indices: list[Annotated[int, Field(ge=0, le=2**31 - 1)]] | None = Field(None, max_length=100_000)
     mode: MODES | None = None
     n: int = Field(30, ge=1, le=100_000)
     export: StrictBool = True

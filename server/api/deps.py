@@ -6,23 +6,19 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
 
-from server.auth import Principal, Role
-
-
-def _token(request: Request) -> str | None:
-    header = request.headers.get("authorization")
-    if header and header.lower().startswith("bearer "):
-        return header[7:].strip()
-    return request.query_params.get("token")
+from server.auth import SESSION_COOKIE, Principal, Role, bearer
 
 
 def principal(request: Request) -> Principal:
-    who = request.app.state.auth.resolve(_token(request))
+    """The signed-in user: ``Authorization: Bearer`` or the session cookie (never a URL token)."""
+    who = request.app.state.auth.resolve(bearer(request.headers.get("authorization")),
+                                         request.cookies.get(SESSION_COOKIE))
     if who is None:
+        hint = (" (tokens in URLs are not accepted)" if "token" in request.query_params else "")
         raise HTTPException(
             401,
-            "authentication required: send 'Authorization: Bearer <token>' "
-            "(create one with `reflex-station users add NAME --role ROLE`)",
+            "authentication required: sign in at /login, or send 'Authorization: Bearer <token>' "
+            f"(create one with `reflex-station users add NAME --role ROLE`){hint}",
             headers={"WWW-Authenticate": "Bearer"},
         )
     return who
@@ -30,7 +26,7 @@ def principal(request: Request) -> Principal:
 
 def operator(who: Annotated[Principal, Depends(principal)]) -> Principal:
     """Robot-moving and recording endpoints: operators only."""
-    if who.role is not Role.OPERATOR:
+    if not who.has(Role.OPERATOR):
         raise HTTPException(
             403,
             f"user {who.name!r} has role {who.role.value!r}; only an operator may move the robot or record",
@@ -41,7 +37,7 @@ def operator(who: Annotated[Principal, Depends(principal)]) -> Principal:
 def staff(who: Annotated[Principal, Depends(principal)]) -> Principal:
     """Endpoints that show collection details (mode, task, suggested outcome, labels): never an
     annotator, whose labels must stay blind to them (see ``server.api.labeling``)."""
-    if who.role is Role.ANNOTATOR:
+    if who.has(Role.ANNOTATOR):
         raise HTTPException(
             403, f"user {who.name!r} is an annotator; episode and session details are hidden while labeling",
         )

@@ -1,9 +1,9 @@
 """Annotator-facing labeling API: a blind per-annotator queue, episode videos and own labels.
 
-Routes under ``/api/label`` accept **annotator tokens only**: even with auth off on loopback a
-tokenless request (the built-in local operator) gets 401, because every label must name the person
-who gave it; operator and admin tokens get 403. Sign in with ``reflex-station users add NAME --role
-annotator`` and that token (``Authorization: Bearer``, or ``?token=`` for ``<video>``).
+Routes under ``/api/label`` accept **annotators only** (every label names the person who gave it):
+no credential gets 401, operator and admin credentials get 403. Sign in with ``reflex-station users
+add NAME --role annotator`` and that token (``Authorization: Bearer``, or the session cookie that
+``/label``'s sign-in form obtains for it, which also signs in the ``<video>`` requests).
 
 Blind by design: everything an annotator receives is built from a whitelist (an opaque episode
 handle, frame count, fps, duration, the camera clips and their own label) — never the collection
@@ -43,7 +43,6 @@ from datetime import datetime
 from fractions import Fraction
 from pathlib import Path
 from typing import Annotated, Any, Literal
-from urllib.parse import quote
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request
 from fastapi import Path as PathParam
@@ -440,7 +439,7 @@ class LabelingService:
         from storage.index.models import AnnotatorRole
         from storage.index.repo import ensure_annotator
 
-        role = AnnotatorRole.ADMIN if who.role is Role.ADMIN else AnnotatorRole.ANNOTATOR
+        role = AnnotatorRole.ADMIN if who.has(Role.ADMIN) else AnnotatorRole.ANNOTATOR
         cache_key = (who.name, role.value)
         with self._lock:
             known = self._users.get(cache_key)
@@ -555,15 +554,15 @@ class LabelingService:
                     "length": int(episode.length_frames), "duration_s": float(episode.duration_s),
                     "own": None if own is None else _own_json(own), "locked": locked}
 
-    def episode_view(self, me: IndexUser, episode_id: int, token: str | None) -> dict[str, Any]:
-        """The blind view of one episode: only what labeling needs (see the module docstring)."""
+    def episode_view(self, me: IndexUser, episode_id: int) -> dict[str, Any]:
+        """The blind view of one episode: only what labeling needs (see the module docstring).
+        Video URLs carry no token: the browser's session cookie signs them in."""
         access = self._access(me, episode_id)
         handle = self.handle(me.name, episode_id)
-        suffix = f"?token={quote(token)}" if token else ""
         videos = {}
         for camera in self.config.cameras:
             v = self._playable(access, episode_id, camera)
-            videos[camera] = {"url": f"/api/label/episodes/{handle}/video/{camera}{suffix}",
+            videos[camera] = {"url": f"/api/label/episodes/{handle}/video/{camera}",
                               "from_s": v.from_s, "to_s": v.to_s}
         return {
             "handle": handle,
@@ -702,15 +701,7 @@ def labeling_service(request: Request) -> LabelingService:
 
 
 def _require_role(who: Principal, role: Role, what: str) -> Principal:
-    if who.local:
-        raise HTTPException(
-            401,
-            f"{what} needs a named {role.value}: sign in with a token from "
-            f"`reflex-station users add NAME --role {role.value}` (the tokenless local session is an "
-            "operator and has no name to label under)",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
-    if who.role is not role:
+    if not who.has(role):
         raise HTTPException(403, f"user {who.name!r} has role {who.role.value!r}; {what} is for "
                                  f"{role.value}s only")
     return who
@@ -743,13 +734,6 @@ class LabelBody(BaseModel):
     note: str = Field("", max_length=2000)
 
 
-def _token(request: Request) -> str | None:
-    header = request.headers.get("authorization")
-    if header and header.lower().startswith("bearer "):
-        return header[7:].strip()
-    return request.query_params.get("token")
-
-
 @router.get("/me")
 def me(who: Annotator, service: Service) -> dict[str, Any]:
     """Who is signed in, the labels per episode, the label definitions and the shortcuts."""
@@ -780,7 +764,7 @@ def next_episode(who: Annotator, service: Service, request: Request) -> dict[str
     # queue: offer the next one (a broken video is logged and stays in the queue).
     for episode_id in ids[:NEXT_CANDIDATES]:
         try:
-            view = service.episode_view(me_, episode_id, _token(request))
+            view = service.episode_view(me_, episode_id)
         except LabelRefused as exc:
             problem = exc
             continue
@@ -799,7 +783,7 @@ def my_labels(who: Annotator, service: Service) -> dict[str, Any]:
 def get_episode(handle: Handle, who: Annotator, service: Service, request: Request) -> dict[str, Any]:
     me_ = service.user(who)
     try:
-        return service.episode_view(me_, service.resolve(who.name, handle), _token(request))
+        return service.episode_view(me_, service.resolve(who.name, handle))
     except LabelRefused as exc:
         raise refused(exc) from None
 

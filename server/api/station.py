@@ -10,22 +10,23 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from controller.sim.cup import CUPS
 from controller.types import ControlMode
-from server.api.deps import operator, principal, runtime, staff
+from server.api.deps import operator, runtime, staff
 from server.auth import Principal
+from server.fields import Text
 
 router = APIRouter()
 Operator = Annotated[Principal, Depends(operator)]
-Anyone = Annotated[Principal, Depends(principal)]
 Staff = Annotated[Principal, Depends(staff)]
 Runtime = Annotated[Any, Depends(runtime)]
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # strict: JSON true is no step count and "3" no number; extra fields are refused.
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class ModeBody(Strict):
-    mode: ControlMode
+    mode: Annotated[ControlMode, Field(strict=False)]  # from its JSON string value
 
 
 class GripperBody(Strict):
@@ -33,9 +34,13 @@ class GripperBody(Strict):
 
 
 class RecordBody(Strict):
-    task: str = Field(min_length=1, max_length=500)
-    operator: str = Field("", max_length=255)
-    metadata: dict[str, str | int | float | bool] = Field(default_factory=dict)
+    task: Text = Field(min_length=1, max_length=500)
+    operator: Text = Field("", max_length=255)
+    metadata: dict[
+        Annotated[Text, Field(min_length=1, max_length=100)],
+        Annotated[Text, Field(max_length=1000)] | Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
+        | float | bool,
+    ] = Field(default_factory=dict, max_length=50)
 
     @field_validator("task")
     @classmethod
@@ -57,7 +62,7 @@ class RecordBody(Strict):
 
 class ResetBody(Strict):
     seed: int | None = Field(None, ge=0, le=2**31 - 1)
-    object: str | None = None
+    object: Text | None = Field(None, max_length=64)
     disturbance: bool | None = None
 
     @field_validator("object")
@@ -70,11 +75,12 @@ class ResetBody(Strict):
 
 class ScriptedBody(Strict):
     record: bool = True
-    task: str = Field("pick up the cup and place it on the target", min_length=1, max_length=500)
+    task: Text = Field("pick up the cup and place it on the target", min_length=1, max_length=500)
 
 
 class LeaderBody(Strict):
-    joints_rad: list[float] = Field(min_length=5, max_length=5, description="SO101 arm joints (rad)")
+    joints_rad: list[Annotated[float, Field(ge=-math.pi, le=math.pi)]] = Field(
+        min_length=5, max_length=5, description="SO101 arm joints (rad)")
     gripper_pct: float = Field(ge=0.0, le=100.0, description="leader gripper, 0 closed .. 100 open")
 
     @field_validator("joints_rad")
@@ -101,7 +107,7 @@ def health(rt: Runtime) -> dict[str, Any]:
 @router.get("/status")
 def status(who: Staff, rt: Runtime) -> dict[str, Any]:
     return {
-        "user": {"name": who.name, "role": who.role.value, "local": who.local},
+        "user": {"name": who.name, "role": who.role.value, "roles": sorted(r.value for r in who.roles)},
         "thresholds": rt.thresholds,
         "objects": sorted(CUPS),
         **rt.session_state(),
@@ -172,7 +178,7 @@ def sim_scripted(who: Operator, rt: Runtime, body: ScriptedBody | None = None) -
 
 
 @router.get("/sim/leader")
-def get_leader(who: Anyone, rt: Runtime) -> dict[str, Any]:
+def get_leader(who: Staff, rt: Runtime) -> dict[str, Any]:
     return rt.leader_pose()
 
 
@@ -183,6 +189,6 @@ def put_leader(body: LeaderBody, who: Operator, rt: Runtime) -> dict[str, Any]:
 
 
 @router.get("/sim/pose")
-def pose(who: Anyone, rt: Runtime) -> dict[str, Any]:
+def pose(who: Staff, rt: Runtime) -> dict[str, Any]:
     """Arm joints, cup pose and place target (the 3D view's input)."""
     return rt.arm_pose()

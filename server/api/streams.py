@@ -6,9 +6,10 @@ from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi import Path as PathParam
 from fastapi.responses import StreamingResponse
 
-from server.api.deps import principal
+from server.api.deps import staff
 from server.auth import Principal
 
 router = APIRouter()
@@ -16,7 +17,7 @@ BOUNDARY = "reflexframe"
 
 
 @router.get("/streams")
-def list_streams(request: Request, who: Annotated[Principal, Depends(principal)]) -> dict:
+def list_streams(request: Request, who: Annotated[Principal, Depends(staff)]) -> dict:
     streams = request.app.state.streams
     return {
         "streams": sorted(streams.encoders),
@@ -28,7 +29,9 @@ def list_streams(request: Request, who: Annotated[Principal, Depends(principal)]
 
 @router.get("/streams/{name}.mjpg")
 async def mjpeg(
-    name: str, request: Request, who: Annotated[Principal, Depends(principal)]
+    name: Annotated[str, PathParam(max_length=64)],
+    request: Request,
+    who: Annotated[Principal, Depends(staff)],
 ) -> StreamingResponse:
     streams = request.app.state.streams
     encoder = streams.encoders.get(name)

@@ -11,6 +11,7 @@ URL works through the same code.
 
 from __future__ import annotations
 
+import os
 import random
 import time
 from collections.abc import Callable, Iterator
@@ -56,6 +57,7 @@ def create_index_engine(url: str, *, busy_timeout_ms: int = DEFAULT_BUSY_TIMEOUT
         parent = Path(parsed.database or "").resolve().parent
         if not parent.is_dir():
             raise IndexDatabaseError(f"index database directory does not exist: {parent}")
+        _private_file(Path(parsed.database or ""))
     engine = create_engine(parsed, **kwargs)
 
     @event.listens_for(engine, "connect")
@@ -78,6 +80,20 @@ def create_index_engine(url: str, *, busy_timeout_ms: int = DEFAULT_BUSY_TIMEOUT
         conn.exec_driver_sql(f"BEGIN {conn.get_execution_options().get(_BEGIN_OPTION, 'DEFERRED')}")
 
     return engine
+
+
+def _private_file(path: Path) -> None:
+    """Create the database file 0600 (or make an existing one so) before SQLite opens it: SQLite
+    gives its ``-wal`` and ``-shm`` files the database file's mode, so they are private too."""
+    try:
+        os.close(os.open(path, os.O_RDWR | os.O_CREAT, 0o600))
+        os.chmod(path, 0o600)
+        for suffix in ("-wal", "-shm", "-journal"):
+            side = path.with_name(path.name + suffix)
+            if side.exists():
+                os.chmod(side, 0o600)
+    except OSError as exc:
+        raise IndexDatabaseError(f"cannot create the index database {path}: {exc}") from exc
 
 
 def write_engine(engine: Engine) -> Engine:

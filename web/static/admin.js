@@ -2,11 +2,9 @@
 // Plain JavaScript, no build step. Admins are not blind: every label and the collection mode show here.
 "use strict";
 
-const TOKEN_KEY = "reflexAdminToken";
-let token = storedToken(TOKEN_KEY);
 const st = { datasets: [], selected: null, detail: null };
 
-function request(method, path, body) { return apiFetch(method, path, body, token); }
+function request(method, path, body) { return apiFetch(method, path, body); }
 
 async function api(method, path, body) { return (await request(method, path, body)).json(); }
 
@@ -24,7 +22,6 @@ function showSignin(reason) {
 }
 
 async function start() {
-  if (!token) { showSignin(""); return; }
   try {
     const data = await api("GET", "/admin/datasets");
     st.datasets = data.datasets;
@@ -49,14 +46,14 @@ async function start() {
   await refresh();
 }
 
-$("signin-form").addEventListener("submit", (ev) => {
+$("signin-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
-  token = $("token-input").value.trim();
+  const token = $("token-input").value.trim();
   $("token-input").value = "";
-  localStorage.setItem(TOKEN_KEY, token);
+  try { await signIn({ token }); } catch (e) { showSignin(e.message); return; }
   start();
 });
-$("sign-out").addEventListener("click", () => { localStorage.removeItem(TOKEN_KEY); token = ""; showSignin("signed out"); });
+$("sign-out").addEventListener("click", async () => { await signOut(); showSignin("signed out"); });
 
 // --- agreement -----------------------------------------------------------------------------------------
 

@@ -1,17 +1,17 @@
-// Shared by the labeling and admin pages: element lookup, toasts, the token kept per page, and REST
-// calls that turn a 4xx/5xx into an ApiError carrying the server's reason.
+// Shared by the labeling, admin and sign-in pages: element lookup, toasts, sign-in, and REST calls
+// that turn a 4xx/5xx into an ApiError carrying the server's reason. The browser holds the session
+// as an HttpOnly cookie (no token in page storage or URLs); same-origin fetches send it.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
 
-// The token from ?token=... is stored under storageKey and taken out of the address bar.
-function storedToken(storageKey) {
-  const fromUrl = new URLSearchParams(location.search).get("token");
-  if (fromUrl) {
-    localStorage.setItem(storageKey, fromUrl);
-    history.replaceState(null, "", location.pathname);
-  }
-  return localStorage.getItem(storageKey) || "";
+// Exchange a token ({token}) or a one-time code ({code}) for the session cookie.
+async function signIn(credential) {
+  return (await apiFetch("POST", "/auth/login", credential)).json();
+}
+
+async function signOut() {
+  await apiFetch("POST", "/auth/logout");
 }
 
 function toast(msg, err) {
@@ -26,12 +26,12 @@ class ApiError extends Error {
   constructor(status, reason) { super(reason); this.status = status; }
 }
 
-// fetch("/api" + path) with the bearer token; resolves to the Response, rejects with ApiError.
-async function apiFetch(method, path, body, token) {
+// fetch("/api" + path) with the session cookie; resolves to the Response, rejects with ApiError.
+async function apiFetch(method, path, body) {
   const headers = {};
   if (body !== undefined) headers["Content-Type"] = "application/json";
-  if (token) headers["Authorization"] = "Bearer " + token;
-  const res = await fetch("/api" + path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  const res = await fetch("/api" + path, { method, headers, credentials: "same-origin",
+                                           body: body === undefined ? undefined : JSON.stringify(body) });
   if (!res.ok) {
     let data = null;
     try { data = await res.json(); } catch (e) { data = null; }

@@ -4,10 +4,10 @@
 "use strict";
 
 const $ = (id) => document.getElementById(id);
-const token = new URLSearchParams(location.search).get("token") || localStorage.getItem("reflexToken") || "";
-if (token) localStorage.setItem("reflexToken", token);
+// Signed in by the HttpOnly session cookie (from /login); REST and WebSockets both carry it.
 const wsBase = (location.protocol === "https:" ? "wss://" : "ws://") + location.host;
-const tokenQuery = token ? "token=" + encodeURIComponent(token) : "";
+const WS_UNAUTHENTICATED = 4401;
+function toSignIn() { location.replace("/login?next=" + encodeURIComponent(location.pathname)); }
 
 const HISTORY_S = 10;           // F_n plot window
 const state = {
@@ -30,10 +30,11 @@ function toast(msg, err) {
 
 async function api(method, path, body) {
   const headers = { "Content-Type": "application/json" };
-  if (token) headers["Authorization"] = "Bearer " + token;
-  const res = await fetch("/api" + path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  const res = await fetch("/api" + path, { method, headers, credentials: "same-origin",
+                                           body: body === undefined ? undefined : JSON.stringify(body) });
   let data = null;
   try { data = await res.json(); } catch (e) { data = null; }
+  if (res.status === 401) { toSignIn(); throw new Error("not signed in"); }
   if (!res.ok) {
     let reason = data && data.detail;
     if (Array.isArray(reason)) reason = reason.map((d) => (d.loc || []).join(".") + ": " + d.msg).join("; ");
@@ -47,10 +48,11 @@ async function api(method, path, body) {
 // --- telemetry ---------------------------------------------------------------------------------
 
 function connectTelemetry() {
-  const ws = new WebSocket(wsBase + "/ws/telemetry" + (tokenQuery ? "?" + tokenQuery : ""));
+  const ws = new WebSocket(wsBase + "/ws/telemetry");
   ws.onopen = () => { $("conn").textContent = "live"; $("conn").className = "badge ok"; };
-  ws.onclose = () => {
+  ws.onclose = (ev) => {
     $("conn").textContent = "offline"; $("conn").className = "badge bad";
+    if (ev.code === WS_UNAUTHENTICATED) { toSignIn(); return; }
     setTimeout(connectTelemetry, 1000);
   };
   ws.onmessage = (ev) => onTelemetry(JSON.parse(ev.data));
@@ -203,7 +205,7 @@ function frameLoop() { drawFn(); drawCop(); requestAnimationFrame(frameLoop); }
 const STREAMS = ["front", "wrist", "tactile_left", "tactile_right", "tactile_diff"];
 
 function connectVideo() {
-  const q = "streams=" + STREAMS.join(",") + (tokenQuery ? "&" + tokenQuery : "");
+  const q = "streams=" + STREAMS.join(",");
   const ws = new WebSocket(wsBase + "/ws/video?" + q);
   ws.binaryType = "arraybuffer";
   const busy = {};

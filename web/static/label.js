@@ -11,11 +11,9 @@
 // longer recording; the server gives each camera's bounds).
 "use strict";
 
-const TOKEN_KEY = "reflexLabelToken";
 const SPEEDS = [0.25, 0.5, 1, 1.5, 2, 4];
 const DRIFT_FRAMES = 1.5;
 
-let token = storedToken(TOKEN_KEY);
 
 const st = {
   me: null,
@@ -33,7 +31,7 @@ window.labelStats = { timing: {}, maxDriftFrames: 0, resyncs: 0, episodesLoaded:
 
 // JSON of the response (null when it has none); errors arrive as ApiError (common.js).
 async function api(method, path, body) {
-  const res = await apiFetch(method, path, body, token);
+  const res = await apiFetch(method, path, body);
   try { return await res.json(); } catch (e) { return null; }
 }
 
@@ -49,7 +47,6 @@ function showSignin(reason) {
 }
 
 async function start() {
-  if (!token) { showSignin(""); return; }
   try {
     st.me = await api("GET", "/label/me");
   } catch (e) {
@@ -66,17 +63,16 @@ async function start() {
   await loadNext();
 }
 
-$("signin-form").addEventListener("submit", (ev) => {
+$("signin-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
-  token = $("token-input").value.trim();
+  const token = $("token-input").value.trim();
   $("token-input").value = "";
-  localStorage.setItem(TOKEN_KEY, token);
+  try { await signIn({ token }); } catch (e) { showSignin(e.message); return; }
   start();
 });
 
-$("sign-out").addEventListener("click", () => {
-  localStorage.removeItem(TOKEN_KEY);
-  token = "";
+$("sign-out").addEventListener("click", async () => {
+  await signOut();
   stopVideos();
   showSignin("signed out");
 });
