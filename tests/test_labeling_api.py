@@ -32,6 +32,7 @@ from server.api.labeling import LabelingConfig, LabelingService, VideoClips, cut
 from server.app import ServerSettings, create_app
 from server.auth import UserStore
 from server.runtime import RuntimeConfig
+from server.testing import loopback_client
 from storage.curate import read_selection_record
 from storage.features import station_features
 from storage.index import open_index, reindex
@@ -158,7 +159,7 @@ def make_station(tmp_path: Path, templates: dict[str, Path], datasets: tuple[str
                                     labeling=LabelingConfig(required_labels=required)))
     if clock is not None:
         app.state.labeling.now = clock
-    return Station(TestClient(app), app.state.labeling, data, roots, ids, tokens)
+    return Station(loopback_client(app), app.state.labeling, data, roots, ids, tokens)
 
 
 @pytest.fixture
@@ -186,7 +187,7 @@ def walk(value: Any) -> Iterator[tuple[str | None, Any]]:
 def test_label_routes_need_a_named_annotator_and_admin_routes_an_admin(station: Station) -> None:
     c = station.client
     for path in ("/api/label/me", "/api/label/next", "/api/admin/agreement", "/api/admin/labels.csv"):
-        r = c.get(path)  # tokenless on loopback: the local operator has no name to label under
+        r = c.get(path)  # no credential: authentication is always on
         assert r.status_code == 401 and "users add" in r.json()["detail"], path
     assert c.get("/api/label/me", headers=station.auth("op")).status_code == 403
     r = c.get("/api/label/next", headers=station.auth("chief"))
@@ -210,7 +211,7 @@ def test_annotators_cannot_see_episode_or_session_details(station: Station) -> N
     from starlette.websockets import WebSocketDisconnect
 
     with pytest.raises(WebSocketDisconnect) as info, \
-            c.websocket_connect(f"/ws/telemetry?token={station.tokens['ana']}") as ws:
+            c.websocket_connect("/ws/telemetry", headers=station.auth("ana")) as ws:
         ws.receive_text()
     assert info.value.code == 4403
 
@@ -291,7 +292,7 @@ def test_queue_is_a_fixed_random_order_per_annotator(tmp_path: Path, templates: 
     # The order survives a restart (the key lives in the data dir) and /next follows it.
     st.service.close()
     again = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=st.data)))
-    c2 = TestClient(again)
+    c2 = loopback_client(again)
     q2 = c2.get("/api/label/queue", params={"limit": 1000}, headers=st.auth("ana")).json()
     assert [again.state.labeling.resolve("ana", h) for h in q2["handles"]] == orders["ana"]
     first = c2.get("/api/label/next", headers=st.auth("ana")).json()
@@ -416,7 +417,7 @@ def test_malformed_or_premature_requests_get_4xx_with_a_reason(station: Station,
 
 def _annotate_all(st: Station, user: str, seed: int, served: dict[str, list[int]],
                   submitted: dict[str, dict[int, str]], errors: list[str], statuses: Counter[int]) -> None:
-    client = TestClient(st.client.app)
+    client = loopback_client(st.client.app)
     rng = random.Random(seed)
     for _ in range(200):
         r = client.get("/api/label/next", headers=st.auth(user))
@@ -769,8 +770,13 @@ def test_video_endpoint_serves_ranges_and_cut_clips(station: Station, tmp_path: 
         assert resumed.status_code == 206 and resumed.content == full.content[100:]
     assert view["videos"]["wrist"]["from_s"] == 0.0
     assert view["videos"]["wrist"]["to_s"] == pytest.approx(POOL_SPECS[0].frames / 30)
-    token_url = c.get(url.split("?")[0], params={"token": station.tokens["ana"]})
-    assert token_url.status_code == 200 and token_url.content == full.content  # <video src> sends no header
+    assert "token" not in url and "?" not in url  # no credential in a URL (access logs, history)
+    assert c.get(url, params={"token": station.tokens["ana"]}).status_code == 401
+    # <video src> sends no header: the browser's session cookie signs it in.
+    c.post("/api/auth/login", json={"token": station.tokens["ana"]})
+    by_cookie = c.get(url)
+    c.cookies.clear()
+    assert by_cookie.status_code == 200 and by_cookie.content == full.content
 
     shared = tmp_path / "shared.mp4"
     _numbered_video(shared, 60)

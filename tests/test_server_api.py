@@ -10,16 +10,18 @@ import pytest
 from fastapi.testclient import TestClient
 
 from server.app import ServerSettings, create_app
-from server.auth import AuthPolicy, Role, UserStore, check_bind
+from server.auth import Role, UserStore
 from server.runtime import RuntimeConfig
 from server.streams import unpack_ws_frame
+from server.testing import add_user, loopback_client
 
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory):
     data = tmp_path_factory.mktemp("station")
+    headers = add_user(data, "op", "operator")
     app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=data)))
-    with TestClient(app) as c:
+    with loopback_client(app, headers) as c:
         yield c
 
 
@@ -36,7 +38,7 @@ def wait_for(predicate, timeout_s: float = 60.0, interval_s: float = 0.2):
 def test_health_status_and_openapi(client: TestClient) -> None:
     assert client.get("/api/health").json() == {"ok": True, "running": True, "loop_running": True}
     status = client.get("/api/status").json()
-    assert status["user"] == {"name": "local", "role": "operator", "local": True}
+    assert status["user"] == {"name": "op", "role": "operator", "roles": ["operator"]}
     assert status["mode"] == "reflex" and status["thresholds"]["onset_fn"] == 1.5
     assert "plastic_cup" in status["objects"]
     paths = client.get("/openapi.json").json()["paths"]
@@ -251,18 +253,11 @@ def test_user_store_hashes_tokens(tmp_path: Path) -> None:
     assert store.authenticate(token) is None
 
 
-def test_bind_rules() -> None:
-    assert check_bind("127.0.0.1", False) is None
-    assert check_bind("::1", False) is None
-    assert "needs authentication" in check_bind("0.0.0.0", False)
-    assert check_bind("0.0.0.0", True) is None
-
-
-def test_roles_enforced_when_auth_on(tmp_path: Path) -> None:
+def test_roles_enforced(tmp_path: Path) -> None:
     store = UserStore(tmp_path / "users.json")
     op, ann, adm = store.add("op", "operator"), store.add("ann", "annotator"), store.add("adm", "admin")
-    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=tmp_path), auth_required=True))
-    with TestClient(app) as c:
+    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=tmp_path)))
+    with loopback_client(app) as c:
         assert c.get("/api/status").status_code == 401
         assert c.get("/api/status", headers={"Authorization": "Bearer wrong"}).status_code == 401
         # Annotators label blind: no session details for them; admins see them.
@@ -276,13 +271,5 @@ def test_roles_enforced_when_auth_on(tmp_path: Path) -> None:
         h = {"Authorization": f"Bearer {op}"}
         assert c.post("/api/session/arm", headers=h).status_code == 200
         assert c.get("/api/status", headers=h).json()["user"]["name"] == "op"
-        with pytest.raises(Exception), c.websocket_connect("/ws/telemetry") as ws:  # noqa: B017
-            ws.receive_json()
-        with c.websocket_connect(f"/ws/telemetry?token={adm}") as ws:
+        with c.websocket_connect("/ws/telemetry", headers={"Authorization": f"Bearer {adm}"}) as ws:
             assert json.loads(ws.receive_text())["type"] == "telemetry"
-
-
-def test_auth_policy_local_operator(tmp_path: Path) -> None:
-    policy = AuthPolicy(False, UserStore(tmp_path / "users.json"))
-    assert policy.resolve(None).local is True
-    assert policy.resolve("bogus") is None  # a presented token is always checked
