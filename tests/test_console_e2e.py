@@ -36,9 +36,14 @@ def server_url(tmp_path_factory: pytest.TempPathFactory):
     import uvicorn
 
     from server.app import ServerSettings, create_app
+    from server.auth import OWNER_NAME, UserStore
     from server.runtime import RuntimeConfig
 
-    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=tmp_path_factory.mktemp("station"))))
+    data = tmp_path_factory.mktemp("station")
+    store = UserStore(data / "users.json")
+    store.ensure_owner()  # what the first `serve` does
+    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=data)))
+    app.state.login_code = store.issue_login_code(OWNER_NAME)
     port = _free_port()
     server = uvicorn.Server(
         uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws="websockets-sansio")
@@ -49,7 +54,7 @@ def server_url(tmp_path_factory: pytest.TempPathFactory):
     while not server.started:
         assert time.monotonic() < deadline, "server did not start"
         time.sleep(0.1)
-    yield f"http://127.0.0.1:{port}"
+    yield f"http://127.0.0.1:{port}", app.state.login_code
     server.should_exit = True
     thread.join(15)
 
@@ -62,7 +67,8 @@ def _fn_min(page) -> float:
         return float("nan")
 
 
-def test_console_records_a_reflex_episode(server_url: str) -> None:
+def test_console_records_a_reflex_episode(server_url: tuple[str, str]) -> None:
+    server_url, login_code = server_url
     ARTIFACTS.mkdir(exist_ok=True)
     with playwright_api.sync_playwright() as pw:
         browser = pw.chromium.launch(
@@ -72,7 +78,12 @@ def test_console_records_a_reflex_episode(server_url: str) -> None:
         page = browser.new_page(viewport={"width": 1500, "height": 1100})
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
+        # Not signed in: the console sends the browser to /login; the one-time link `serve` prints
+        # (code in the fragment) signs it in with a session cookie and returns to the console.
         page.goto(server_url + "/console", wait_until="domcontentloaded", timeout=60_000)
+        page.wait_for_url("**/login?next=%2Fconsole", timeout=60_000)
+        page.goto(server_url + "/login?next=/console#code=" + login_code, wait_until="domcontentloaded")
+        page.wait_for_url("**/console", timeout=60_000)
         page.set_default_timeout(60_000)
         expect = playwright_api.expect
         expect(page.locator("#conn")).to_have_text("live", timeout=20_000)

@@ -271,7 +271,9 @@ def test_annotator_labels_an_episode_with_the_keyboard(live: Live) -> None:
         # The admin page shows both labels (not blind) and the audit trail.
         admin = browser.new_page(viewport={"width": 1500, "height": 1000})
         admin.on("pageerror", lambda e: errors.append(str(e)))
-        admin.goto(live.url + "/admin?token=" + live.tokens["admin"], wait_until="domcontentloaded")
+        admin.goto(live.url + "/admin", wait_until="domcontentloaded")
+        admin.fill("#token-input", live.tokens["admin"])
+        admin.press("#token-input", "Enter")
         expect(admin.locator("#episode-table tbody tr")).to_have_count(2)
         expect(admin.locator("#agreement-table tbody tr").first).to_contain_text("overall")
         admin.locator(f"#episode-table tbody tr[data-episode='{episode_id}']").click()

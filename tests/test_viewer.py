@@ -14,12 +14,12 @@ import pytest
 
 pytest.importorskip("viser")
 import viser.transforms as vtf
-from fastapi.testclient import TestClient
 
 from controller.config_loader import ConfigError
 from controller.sim.kinematics import tcp_pose
 from server.app import ServerSettings, create_app
 from server.runtime import RuntimeConfig
+from server.testing import add_user, loopback_client
 from server.viewer import (
     SceneState,
     Viewer3D,
@@ -243,7 +243,7 @@ def test_geometry_helpers() -> None:
 def test_app_serves_the_view_of_the_running_station(tmp_path: Path) -> None:
     port = free_port()
     settings = ServerSettings(runtime=RuntimeConfig(data_dir=tmp_path), viewer=ViewerConfig(port=port))
-    with TestClient(create_app(settings)) as client:
+    with loopback_client(create_app(settings), add_user(tmp_path, "op", "operator")) as client:
         info = client.get("/api/viewer").json()
         assert info["running"] and info["port"] == port and info["host"] == "127.0.0.1"
         viewer = client.app.state.viewer  # type: ignore[attr-defined]
@@ -256,6 +256,7 @@ def test_app_serves_the_view_of_the_running_station(tmp_path: Path) -> None:
 
 
 def test_app_without_viewer_says_so(tmp_path: Path) -> None:
-    with TestClient(create_app(ServerSettings(runtime=RuntimeConfig(data_dir=tmp_path)))) as client:
+    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=tmp_path)))
+    with loopback_client(app, add_user(tmp_path, "op", "operator")) as client:
         info = client.get("/api/viewer").json()
         assert info["enabled"] is False and info["running"] is False and info["port"] is None
