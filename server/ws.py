@@ -172,8 +172,9 @@ async def _authorize(ws: WebSocket) -> bool:
 
     await ws.accept()
     policy = ws.app.state.auth
-    principal = policy.resolve(bearer(ws.headers.get("authorization")), ws.cookies.get(SESSION_COOKIE))
-    if principal is None:
+    token, cookie = bearer(ws.headers.get("authorization")), ws.cookies.get(SESSION_COOKIE)
+    principal = policy.resolve(token, cookie)
+    if principal is None and not (token or cookie):  # nothing presented: maybe a first message
         try:
             first = json.loads(await asyncio.wait_for(ws.receive_text(), FIRST_MESSAGE_TIMEOUT_S))
             token = first.get("token") if isinstance(first, dict) else None
