@@ -123,7 +123,7 @@ def test_every_route_for_every_caller(station) -> None:
 
 @pytest.mark.parametrize("path", ["/ws/telemetry", "/ws/video?streams=front"])
 def test_websockets_for_every_caller(station, path: str) -> None:
-    app, client, headers = station
+    _app, client, headers = station
     who = docs_table()[("WS", path.split("?")[0])]
     for caller in CALLERS:
         allowed = caller in ALLOWED[who]
