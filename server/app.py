@@ -128,6 +128,7 @@ def create_app(
         app.add_exception_handler(exc_type, _bad_request)
     app.add_exception_handler(RequestValidationError, _invalid)
     _storage_handlers(app)
+    _document_errors(app)
 
     from server.api import admin, episodes, labeling, login, station
     from server.api import streams as stream_api
@@ -159,6 +160,35 @@ def create_app(
         return FileResponse(WEB_DIR / "login.html", headers={"Cache-Control": "no-store"})
 
     return app
+
+
+ERROR_RESPONSES: dict[int, str] = {
+    400: "a value the station cannot use", 401: "no or invalid credential", 403: "wrong role or a "
+    "cross-origin request", 404: "no such resource", 409: "conflicts with the station's state",
+    413: "request body too large", 421: "unknown Host (loopback or --allowed-host only)",
+}
+
+
+def _document_errors(app: FastAPI) -> None:
+    """Every operation's schema lists the error statuses any route may give, each ``{detail}``."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = build()
+        schema.setdefault("components", {}).setdefault("schemas", {})["Error"] = {
+            "type": "object", "properties": {"detail": {"type": "string"}}, "required": ["detail"]}
+        for operations in schema.get("paths", {}).values():
+            for operation in operations.values():
+                responses = operation.setdefault("responses", {})
+                for status, what in ERROR_RESPONSES.items():
+                    responses.setdefault(str(status), {"description": what, "content": {
+                        "application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}})
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def _storage_handlers(app: FastAPI) -> None:

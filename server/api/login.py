@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request, Response
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from server.api.deps import principal
 from server.auth import SESSION_COOKIE, Principal
@@ -25,6 +25,12 @@ class LoginBody(BaseModel):
     token: Text | None = Field(None, min_length=1, max_length=200, description="a user's token")
     code: Text | None = Field(None, min_length=1, max_length=200, description="a one-time login code")
 
+    @model_validator(mode="after")
+    def _one(self) -> LoginBody:
+        if (self.token is None) == (self.code is None):
+            raise ValueError("send exactly one of 'token' or 'code'")
+        return self
+
 
 def _who(who: Principal) -> dict[str, Any]:
     return {"name": who.name, "role": who.role.value, "roles": sorted(r.value for r in who.roles)}
@@ -33,8 +39,6 @@ def _who(who: Principal) -> dict[str, Any]:
 @router.post("/login")
 def login(body: LoginBody, request: Request, response: Response) -> dict[str, Any]:
     """Exchange a token or a one-time code for the session cookie (401 when neither is valid)."""
-    if (body.token is None) == (body.code is None):
-        raise HTTPException(422, "send exactly one of 'token' or 'code'")
     policy = request.app.state.auth
     who = (policy.store.authenticate(body.token) if body.token is not None
            else policy.store.redeem_login_code(body.code))
