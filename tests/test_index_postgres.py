@@ -40,18 +40,25 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _skip(reason: str) -> None:
+    # CI (.ci/run) installs Debian's postgresql and sets REFLEX_REQUIRE_POSTGRES: there a skip is a failure.
+    if os.environ.get("REFLEX_REQUIRE_POSTGRES"):
+        pytest.fail(f"PostgreSQL is required here: {reason}")
+    pytest.skip(reason)
+
+
 @pytest.fixture(scope="module")
 def pg_server() -> Iterator[str]:
     initdb, pg_ctl = _pg_bin("initdb"), _pg_bin("pg_ctl")
     if not initdb or not pg_ctl:
-        pytest.skip("PostgreSQL server binaries (initdb, pg_ctl) not installed")
+        _skip("PostgreSQL server binaries (initdb, pg_ctl) not installed")
     prefix: list[str] = []
     base = Path(tempfile.mkdtemp(prefix="reflex-pg-"))
     if os.geteuid() == 0:  # initdb refuses to run as root
         try:
             user = pwd.getpwnam("postgres")
         except KeyError:
-            pytest.skip("running as root and there is no 'postgres' user to run the server")
+            _skip("running as root and there is no 'postgres' user to run the server")
         os.chown(base, user.pw_uid, user.pw_gid)
         prefix = ["runuser", "-u", "postgres", "--"]
     data, port = base / "data", _free_port()
@@ -63,7 +70,7 @@ def pg_server() -> Iterator[str]:
                         "-t", "60", "start"], check=True, capture_output=True, timeout=120)
     except (subprocess.SubprocessError, OSError) as exc:
         shutil.rmtree(base, ignore_errors=True)
-        pytest.skip(f"could not start a PostgreSQL server: {exc}")
+        _skip(f"could not start a PostgreSQL server: {exc}")
     try:
         yield f"postgresql+psycopg://reflex@127.0.0.1:{port}"
     finally:
