@@ -228,8 +228,10 @@ def load_pool(
     episode_indices: Collection[int] | None = None,
     mode: CollectionMode | str | None = None,
     rule: ConsensusRule = DEFAULT_RULE,
+    include_interrupted: bool = False,
 ) -> list[PoolEpisode]:
-    """Active episodes of one dataset (optionally only these indices / this collection mode)."""
+    """Active episodes of one dataset (optionally only these indices / this collection mode); episodes
+    recovered from a crash (``interrupted``) only when ``include_interrupted``."""
     stmt = (select(Episode.id, Episode.episode_index, Episode.cq_frames, Episode.cq_near_frames, Dataset.name)
             .join(Dataset, Dataset.id == Episode.dataset_id)
             .where(Episode.dataset_id == dataset_id, Episode.status == EpisodeStatus.ACTIVE.value)
@@ -238,12 +240,16 @@ def load_pool(
         stmt = stmt.where(Episode.episode_index.in_(list(episode_indices)))
     if mode is not None:
         stmt = stmt.where(Episode.mode == coerce_enum(CollectionMode, mode, "collection mode").value)
+    if not include_interrupted:
+        stmt = stmt.where(Episode.interrupted.is_(False))
     rows = session.execute(stmt).all()
     if episode_indices is not None:
         absent = sorted(set(episode_indices) - {r.episode_index for r in rows})
         if absent:
             raise ScreeningError(f"episodes {absent} are not active episodes of dataset {dataset_id}"
-                                 + (f" in mode {mode}" if mode is not None else ""))
+                                 + (f" in mode {mode}" if mode is not None else "")
+                                 + ("" if include_interrupted else " (interrupted episodes need "
+                                    "include_interrupted)"))
     labels = {e.episode_id: e for e in load_episode_labels(session, episode_ids=[r.id for r in rows])}
     return [PoolEpisode(r.id, dataset_id, r.name, r.episode_index, labels[r.id].consensus(rule),
                         r.cq_frames, r.cq_near_frames) for r in rows]

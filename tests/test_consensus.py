@@ -259,12 +259,17 @@ def test_migration_0003_adds_tables_and_keeps_labels(tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path / 'index.sqlite'}"
     engine = create_index_engine(url)
     assert upgrade(engine, "0002") == "0002"
+    with engine.begin() as conn:  # the later episodes.interrupted column (0004) the ORM writes
+        conn.execute(text("ALTER TABLE episodes ADD COLUMN interrupted BOOLEAN NOT NULL DEFAULT 0"))
     engine.dispose()
     # Label through the 0002 schema: the repository only touches tables that exist there.
     db = IndexDB(create_index_engine(url))
     ids, _, _ = _setup(db, tmp_path / "ds", [TIE])
     db.close()
-    with open_index(url) as db:
+    engine = create_index_engine(url)
+    assert upgrade(engine, "0003") == "0003"
+    engine.dispose()
+    with IndexDB(create_index_engine(url)) as db:
         with db.engine.connect() as conn:
             assert current_revision(conn) == "0003"
             tables = set(inspect(conn).get_table_names())

@@ -57,6 +57,7 @@ class PoolBody(Strict):
     mode: MODES | None = None
     n: int = Field(30, ge=1, le=100_000)
     export: StrictBool = True
+    include_interrupted: StrictBool = Field(False, description="also episodes recovered from a crash")
     output_name: str | None = Field(None, description="new dataset under <data dir>/datasets/")
 
     @field_validator("output_name")
@@ -88,7 +89,7 @@ def _episode_row(ep: Any, dataset: str) -> dict[str, Any]:
         "object": ep.object, "condition": ep.condition, "seed": ep.seed,
         "length_frames": ep.length_frames, "duration_s": ep.duration_s,
         "suggested_outcome": ep.suggested_outcome, "suggested_deformation": ep.suggested_deformation,
-        "cq_frames": ep.cq_frames, "cq_near_frames": ep.cq_near_frames,
+        "interrupted": ep.interrupted, "cq_frames": ep.cq_frames, "cq_near_frames": ep.cq_near_frames,
         "cq_near_occupancy": ep.cq_near_frames / ep.cq_frames if ep.cq_frames else None,
     }
 
@@ -283,7 +284,8 @@ def _screen(service: LabelingService, body: PoolBody, kind: str) -> dict[str, An
         source_root, source_name = Path(dataset.root_path), dataset.name
         try:
             pool = load_pool(session, dataset_id=body.dataset_id, episode_indices=body.episode_indices,
-                             mode=body.mode, rule=service.rule)
+                             mode=body.mode, rule=service.rule,
+                             include_interrupted=body.include_interrupted)
             if kind == "visual":
                 assert isinstance(body, VisualBody)
                 selection = visual_screening(
@@ -296,7 +298,8 @@ def _screen(service: LabelingService, body: PoolBody, kind: str) -> dict[str, An
 
     now = service.utcnow()
     rule = {**selection.rule, "source_dataset": source_name, "source_dataset_id": body.dataset_id,
-            "pool_filter": {"episode_indices": body.episode_indices, "mode": body.mode},
+            "pool_filter": {"episode_indices": body.episode_indices, "mode": body.mode,
+                            "include_interrupted": body.include_interrupted},
             "source_episode_indices": [e.episode_index for e in selection.source],
             "selected_source_episode_indices": selection.selected_episode_indices}
     dest: Path | None = None

@@ -28,6 +28,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
@@ -184,6 +185,8 @@ class Episode(Base):
     suggested_deformation: Mapped[bool | None] = mapped_column(Boolean)
     status: Mapped[str] = mapped_column(String(16), default=EpisodeStatus.ACTIVE.value)
     dropped_frames: Mapped[int] = mapped_column(default=0)
+    interrupted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    """Recovered from a crash or kill (a partial episode): out of screening and training by default."""
     extra: Mapped[dict[str, Any]]  # remaining per-episode metadata (software version, station config)
     created_at: Mapped[datetime]
     updated_at: Mapped[datetime]

@@ -39,6 +39,7 @@ DB_URL_ENV = "REFLEX_STATION_DB"
 # Keys of an EpisodeRecord's metadata that become episode columns; all others go to ``extra``.
 COLUMN_KEYS = (
     "mode", "operator", "object", "condition", "seed", "suggested_outcome", "suggested_deformation",
+    "recovered",
 )
 EXIT_OK, EXIT_ERROR, EXIT_BAD_DATASET, EXIT_DB = 0, 1, 2, 3
 
@@ -210,6 +211,7 @@ def _episode_values(dataset: Dataset, record: EpisodeRecord) -> dict[str, Any]:
         "suggested_deformation": None if deformation is None else bool(deformation),
         "status": (EpisodeStatus.DELETED if record.deleted else EpisodeStatus.ACTIVE).value,
         "dropped_frames": int(record.dropped_frames),
+        "interrupted": bool(meta.get("recovered", False)),
         "extra": extra,
     }
 
