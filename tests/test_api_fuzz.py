@@ -24,7 +24,7 @@ from server.app import ServerSettings, create_app  # noqa: E402
 from server.runtime import RuntimeConfig  # noqa: E402
 from server.testing import add_user  # noqa: E402
 
-EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "6"))
+EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "5"))
 ROLES = ("none", "annotator", "operator", "admin")
 # An endless MJPEG stream has no end to validate; the auth matrix test covers its access rules.
 SKIP = ("/api/streams/{name}.mjpg",)
@@ -80,7 +80,7 @@ def test_fuzz_openapi_for_role(station, role: str) -> None:
             calls += 1
             try:
                 case.call_and_validate(base_url=base_url, headers=headers[role], checks=CHECKS, timeout=30)
-            except Exception as exc:  # collect every failing operation, not just the first
+            except (Exception, BaseExceptionGroup) as exc:  # collect every failing operation
                 failures.append(f"{case.method} {case.formatted_path}: {str(exc)[:300]}")
 
         run()

@@ -364,7 +364,9 @@ def _export(service: LabelingService, dataset_id: int | None, fmt: str) -> Respo
                     headers={"Content-Disposition": f'attachment; filename="labels.{fmt}"'})
 
 
-@router.get("/labels.csv")
+@router.get("/labels.csv", response_class=Response,
+            responses={200: {"content": {"text/csv": {"schema": {"type": "string"}}},
+                             "description": "CSV, formula-like cells neutralized"}})
 def labels_csv(who: Admin, service: Service, dataset_id: DatasetQuery = None) -> Response:
     """Every current label with its episode's consensus (episode, annotator, label, time, consensus)."""
     return _export(service, dataset_id, "csv")
