@@ -369,7 +369,10 @@ class StationRuntime:
         if self._writer_factory is not None:
             self._writer = self._writer_factory(self.dataset_root)
         else:
+            from storage.recovery import recover_dataset
+
             self.dataset_root.parent.mkdir(parents=True, exist_ok=True)
+            recover_dataset(self.dataset_root)  # an episode a crash or kill left in staging
             self._writer = DatasetWriter(
                 self.dataset_root,
                 station_features(True, image, tactile),
@@ -377,6 +380,10 @@ class StationRuntime:
                 enums={"reflex.state": list(reflex_state_names())},
             )
         self._index = open_index(self.config.index_url or default_url(Path(self.config.data_dir)))
+        if self._writer_factory is None:
+            from storage.recovery import sync_index
+
+            sync_index(self._index, self.dataset_root)  # saved (or recovered) but never indexed
 
     def _build_rig(self, seed: int, object_name: str, disturbance: bool) -> _Rig:
         self._generation += 1

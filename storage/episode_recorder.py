@@ -50,8 +50,10 @@ class EpisodeRecorder:
                  image_shape: tuple[int, int, int] = (480, 640, 3),
                  tactile_shape: tuple[int, int, int] = (240, 320, 3)) -> None:
         from storage.features import reflex_state_names
+        from storage.recovery import recover_dataset, sync_index
 
         self.root = Path(dataset_root)
+        recover_dataset(self.root)  # an episode a crash or kill left in staging
         self._writer = DatasetWriter(
             self.root, station_features(tactile_video, image_shape, tactile_shape),
             enums={"reflex.state": list(reflex_state_names())},
@@ -62,6 +64,7 @@ class EpisodeRecorder:
             from storage.index.schema import open_index
 
             self._index = open_index(index_url)
+            sync_index(self._index, self.root)  # saved (or recovered) but never indexed
         self._open: _Open | None = None
 
     # --- episode lifecycle ------------------------------------------------------------------------
