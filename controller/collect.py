@@ -247,9 +247,11 @@ def collect_episodes(
     options: CollectOptions,
     stream: TextIO | None = None,
     recorder: Callable[[int, Any], EpisodeSink | None] | None = None,
+    step_log_for: Callable[[int], Path | None] | None = None,
 ) -> list[Any]:
     """Run the episodes, printing the table to ``stream``; ``recorder(index, runner)`` may return a
-    sink that receives each frame of that episode."""
+    sink that receives each frame of that episode; ``step_log_for(index)`` names the CSV step log of
+    that episode's control loop."""
     from controller.sim.episode import EpisodeConfig, EpisodeRunner
     from controller.types import ControlMode
 
@@ -276,6 +278,7 @@ def collect_episodes(
             config = EpisodeConfig(
                 mode=mode, seed=options.seed + i, object_name=options.object_name,
                 disturbance=options.disturbance,
+                step_log_path=step_log_for(i) if step_log_for is not None else None,
             )
             runner = EpisodeRunner(config, hardware=hardware, renderer=renderer)
             sink = recorder(i, runner) if recorder is not None else None
@@ -343,8 +346,11 @@ class DatasetSink:
 
     def close(self, result: Any) -> None:
         outcome = result.outcome
+        from storage.steplogs import episode_log_name
+
         self._recorder.save(
-            {"suggested_outcome": outcome.label.value, "suggested_deformation": bool(outcome.deformed)}
+            {"suggested_outcome": outcome.label.value, "suggested_deformation": bool(outcome.deformed),
+             "step_log": episode_log_name(self.episode_index)}
         )
 
 
@@ -415,9 +421,17 @@ def _collect(options: CollectOptions, stream: TextIO | None, errors: TextIO) -> 
         except DatasetError as exc:
             print(f"reflex-station {COMMAND}: error: {root}: {exc}", file=errors)
             return None
+        from storage.steplogs import episode_log_name
+
+        def step_log(_i: int) -> Path:
+            path = root / episode_log_name(recorder.next_episode_index)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            return path
+
         with recorder:
             results = collect_episodes(
-                options, stream, recorder=lambda i, runner: DatasetSink(recorder, runner, options)
+                options, stream, recorder=lambda i, runner: DatasetSink(recorder, runner, options),
+                step_log_for=step_log,
             )
         print(f"recorded {len(results)} episode(s) into {root}", file=stream or sys.stdout)
     return results

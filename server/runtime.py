@@ -129,6 +129,7 @@ class _Rig:
         mode: ControlMode,
         on_tick: Callable[[], None],
         hardware: StationHardware,
+        log_path: Path | None = None,
     ) -> None:
         """``hardware``: the simulated sensors, shared by every scene of the session (building them
         costs about a second; a scene reset should not)."""
@@ -162,7 +163,7 @@ class _Rig:
         self._rearm = False
         self._on_tick = on_tick
         self.loop = ControlLoop(
-            LoopConfig(period_s=cfg.reflex.period_s, realtime=False, spin_s=0.0, log_path=None),
+            LoopConfig(period_s=cfg.reflex.period_s, realtime=False, spin_s=0.0, log_path=log_path),
             self.controller,
             # Half the staleness horizon: a frame period (33 ms) plus a worker delay of up to ~7 ms
             # passes; beyond that the loop processes the waiting frame itself (acquisition module).
@@ -391,7 +392,14 @@ class StationRuntime:
         self._diff_cache = None
         if self._hardware is None:
             self._hardware = StationHardware(self.config.station)
-        return _Rig(self.config, seed, object_name, disturbance, self._mode, self._note_tick, self._hardware)
+        log_path = None
+        if self._writer_factory is None:  # the loop's step log, copied beside each saved episode
+            from storage.steplogs import session_log_path
+
+            log_path = session_log_path(self.dataset_root, self._generation)
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+        return _Rig(self.config, seed, object_name, disturbance, self._mode, self._note_tick, self._hardware,
+                    log_path)
 
     def _note_tick(self) -> None:
         # Called on the loop thread inside each tick: one deque append, no I/O.
@@ -815,7 +823,21 @@ class StationRuntime:
                 "suggested_deformation": outcome.deformed,
                 "outcome_reasons": list(outcome.reasons),
             }
-        report = self._writer.save_episode()
+        log_src = rig.loop.log_path if rig is not None else None
+        step_log = None
+        if log_src is not None:
+            from storage.steplogs import episode_log_name
+
+            step_log = episode_log_name(rec["episode_index"])
+        report = self._writer.save_episode(
+            extra_metadata=None if step_log is None else {"step_log": step_log})
+        if log_src is not None and step_log is not None:
+            try:
+                from storage.steplogs import copy_complete_rows
+
+                copy_complete_rows(log_src, self.dataset_root / step_log)
+            except OSError as exc:  # the episode is saved; only its timing log is missing
+                self._errors.append(f"step log of episode {rec['episode_index']} not kept: {exc}")
         summary = {
             "episode_index": rec["episode_index"],
             "task": rec["task"],

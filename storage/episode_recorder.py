@@ -69,6 +69,11 @@ class EpisodeRecorder:
 
     # --- episode lifecycle ------------------------------------------------------------------------
 
+    @property
+    def next_episode_index(self) -> int:
+        """The index the next ``start`` gives (episodes are numbered in save order)."""
+        return self._writer.total_episodes
+
     def start(self, task: str, mode: str, *, operator: str, object_name: str, condition: str, seed: int,
               station_config: dict[str, Any] | None = None, extra: dict[str, Any] | None = None) -> int:
         metadata = EpisodeMetadata(

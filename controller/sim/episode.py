@@ -26,6 +26,7 @@ import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -71,6 +72,8 @@ class EpisodeConfig:
     max_duration_s: float = 40.0
     render_images: bool = True
     """Read (and so render) the two RGB cameras every frame; tactile images are always rendered."""
+    step_log_path: Path | None = None
+    """The control loop's CSV step log (``reflex-station replay`` reproduces it); None: no log."""
 
     def validate(self) -> None:
         require(self.seed >= 0, "seed", "must be >= 0")
@@ -278,7 +281,7 @@ class EpisodeRunner:
             return GripperState(s.gripper_opening_mm, s.gripper_effort_nm, s.t_s)
 
         loop = ControlLoop(
-            LoopConfig(period_s=cfg.control_period_s, realtime=False, spin_s=0.0, log_path=None),
+            LoopConfig(period_s=cfg.control_period_s, realtime=False, spin_s=0.0, log_path=cfg.step_log_path),
             controller,
             tactile=lambda: TactileMetrics(latest["left"], latest["right"]),
             intent=teleop.intent,
