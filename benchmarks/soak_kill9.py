@@ -154,7 +154,8 @@ def serve_cycle(state: SoakState, rng: random.Random, n: int) -> None:
 def collect_cycle(state: SoakState, rng: random.Random, n: int, max_s: float = 40.0) -> None:
     before, _ = _on_disk(state.data)
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "collect", "--out", str(state.data),
-                             "--dataset", DATASET, "--episodes", "3", "--seed", str(100 + 3 * n)],
+                             "--dataset", DATASET, "--mode", rng.choice(["reflex", "manual"]),
+                             "--episodes", "3", "--seed", str(100 + 3 * n)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_env(), cwd=REPO)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(proc.stdout or []), daemon=True)
@@ -163,6 +164,8 @@ def collect_cycle(state: SoakState, rng: random.Random, n: int, max_s: float = 4
     try:
         proc.wait(delay)
         killed = False
+        if proc.returncode != 0:
+            state.failures.append(f"collect {n}: exited {proc.returncode} before the kill")
     except subprocess.TimeoutExpired:
         proc.send_signal(signal.SIGKILL)
         proc.wait(30)
