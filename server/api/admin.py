@@ -58,7 +58,8 @@ class PoolBody(Strict):
     n: int = Field(30, ge=1, le=100_000)
     export: StrictBool = True
     include_interrupted: StrictBool = Field(False, description="also episodes recovered from a crash")
-    output_name: str | None = Field(None, description="new dataset under <data dir>/datasets/")
+    output_name: str | None = Field(None, max_length=128,
+                                    description="new dataset under <data dir>/datasets/")
 
     @field_validator("output_name")
     @classmethod
@@ -126,7 +127,7 @@ def episodes(
     status: Annotated[Literal["pending", "consensus", "needs_adjudication", "adjudicated"] | None,
                       Query(description="consensus status")] = None,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**63 - 1)] = 0,
 ) -> dict[str, Any]:
     """Every active episode with its labels, consensus status and decision (dataset, index order)."""
     from sqlalchemy import select

@@ -810,7 +810,8 @@ def skip(handle: Handle, who: Annotator, service: Service) -> dict[str, Any]:
 
 
 @router.get("/episodes/{handle}/video/{camera}")
-def video(handle: Handle, camera: str, who: Annotator, service: Service) -> FileResponse:
+def video(handle: Handle, camera: Annotated[str, PathParam(max_length=64)], who: Annotator,
+          service: Service) -> FileResponse:
     """The camera's MP4 (HTTP Range supported); the episode's bounds are in ``X-Episode-From/To-S``."""
     me_ = service.user(who)
     try:
