@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator
 
 from server.api.labeling import LabelingService, admin, labeling_service
 from server.auth import Principal
+from server.fields import Text
 
 router = APIRouter(prefix="/admin", tags=["label administration"])
 Admin = Annotated[Principal, Depends(admin)]
@@ -35,13 +36,13 @@ MODES = Literal["manual", "reflex", "policy", "policy_arbiter"]
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # no true -> 1, no "3" -> 3
 
 
 class AdjudicateBody(Strict):
     label: Literal["stable", "loose", "drop"]
     deformation: StrictBool = False
-    reason: str = Field(min_length=1, max_length=2000)
+    reason: Text = Field(min_length=1, max_length=2000)
 
     @field_validator("reason")
     @classmethod

@@ -52,6 +52,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool
 from controller.config_loader import require
 from server.api.deps import principal
 from server.auth import Principal, Role
+from server.fields import Text
 
 log = logging.getLogger("reflex_station.labeling")
 
@@ -728,10 +729,10 @@ Handle = Annotated[str, PathParam(pattern=HANDLE_PATTERN, description="opaque ep
 
 
 class LabelBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     label: Literal["stable", "loose", "drop"]
     deformation: StrictBool = False
-    note: str = Field("", max_length=2000)
+    note: Text = Field("", max_length=2000)
 
 
 @router.get("/me")
