@@ -38,6 +38,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from server.streams import unpack_ws_frame  # noqa: E402
+from server.testing import add_user  # noqa: E402
+
+AUTH: dict[str, str] = {}  # the benchmark operator's Authorization header (authentication is always on)
 
 
 def free_port() -> int:
@@ -61,7 +64,7 @@ def telemetry(base: str, seconds: float) -> dict:
     steps: list[int] = []
     ages: list[float] = []
     faults: set[str] = set()
-    with connect(f"ws://{base}/ws/telemetry") as ws:
+    with connect(f"ws://{base}/ws/telemetry", additional_headers=AUTH) as ws:
         end = time.time() + seconds
         while time.time() < end:
             msg = json.loads(ws.recv())
@@ -96,7 +99,7 @@ def telemetry(base: str, seconds: float) -> dict:
 def video_client(base: str, streams: str, seconds: float, out: dict) -> None:
     counts: dict[str, int] = {}
     lat: dict[str, list[float]] = {}
-    with connect(f"ws://{base}/ws/video?streams={streams}", max_size=None) as ws:
+    with connect(f"ws://{base}/ws/video?streams={streams}", max_size=None, additional_headers=AUTH) as ws:
         end = time.time() + seconds
         while time.time() < end:
             header, _ = unpack_ws_frame(ws.recv())
@@ -117,7 +120,8 @@ def video_client(base: str, streams: str, seconds: float, out: dict) -> None:
 
 def mjpeg_client(base: str, seconds: float, out: dict) -> None:
     frames = 0
-    with urllib.request.urlopen(f"http://{base}/api/streams/front.mjpg", timeout=10) as res:
+    mjpeg = urllib.request.Request(f"http://{base}/api/streams/front.mjpg", headers=AUTH)
+    with urllib.request.urlopen(mjpeg, timeout=10) as res:
         end = time.time() + seconds
         while time.time() < end:
             line = res.readline()
@@ -133,7 +137,7 @@ def post(base: str, path: str, body: dict) -> dict:
     req = urllib.request.Request(
         f"http://{base}{path}",
         data=json.dumps(body).encode(),
-        headers={"Content-Type": "application/json"},
+        headers={"Content-Type": "application/json", **AUTH},
         method="POST",
     )
     with urllib.request.urlopen(req, timeout=30) as res:
@@ -147,6 +151,7 @@ def main() -> int:
     port = free_port()
     base = f"127.0.0.1:{port}"
     data = tempfile.mkdtemp(prefix="bench-server-")
+    AUTH.update(add_user(Path(data), "bench", "operator"))
     proc = subprocess.Popen(
         [sys.executable, "-m", "server.cli", "serve", "--data-dir", data, "--port", str(port)],
         cwd=ROOT,
