@@ -151,7 +151,7 @@ def serve_cycle(state: SoakState, rng: random.Random, n: int) -> None:
         state.cycles.append(cycle)
 
 
-def collect_cycle(state: SoakState, rng: random.Random, n: int, max_s: float = 40.0) -> None:
+def collect_cycle(state: SoakState, rng: random.Random, n: int, max_s: float = 90.0) -> None:
     before, _ = _on_disk(state.data)
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "collect", "--out", str(state.data),
                              "--dataset", DATASET, "--mode", rng.choice(["reflex", "manual"]),
@@ -193,7 +193,7 @@ def lerobot_loads(data: Path) -> dict[str, Any]:
 
 
 def soak(kills: int, seed: int = 0, data: Path | None = None, check_lerobot: bool = True,
-         collect_max_s: float = 40.0) -> dict[str, Any]:
+         collect_max_s: float = 90.0) -> dict[str, Any]:
     from server.auth import USERS_FILE, UserStore
 
     data = Path(data or tempfile.mkdtemp(prefix="soak-kill9-"))
@@ -238,11 +238,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--data", type=Path, default=None, help="data directory (default: a new temp dir)")
     parser.add_argument("--no-lerobot", action="store_true", help="skip the lerobot 0.6.1 load check")
+    parser.add_argument("--collect-max-s", type=float, default=90.0,
+                        help="collect is killed at a random moment 5..this many seconds after its start "
+                        "(a collect episode takes 20-40 s on a loaded 2-core machine)")
     args = parser.parse_args(argv)
     from benchmarks.machine_reference import measure_reference
 
     print(measure_reference().line(), flush=True)
-    summary = soak(args.kills, args.seed, args.data, check_lerobot=not args.no_lerobot)
+    summary = soak(args.kills, args.seed, args.data, check_lerobot=not args.no_lerobot,
+                   collect_max_s=args.collect_max_s)
     print(json.dumps(summary, indent=2))
     return 1 if summary["failures"] else 0
 
