@@ -257,3 +257,47 @@ def test_forged_session_cookie_is_refused(station) -> None:
     forged = f"adm.{expires}.{nonce}.{mac}"
     assert c.get("/api/auth/me", headers={"Cookie": f"{SESSION_COOKIE}={forged}"}).status_code == 401
     assert c.get("/api/auth/me", headers={"Cookie": f"{SESSION_COOKIE}={value}"}).status_code == 200
+
+
+def test_first_serve_creates_owner_and_prints_a_one_time_link(tmp_path: Path) -> None:
+    import re
+    import socket
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--data-dir", str(tmp_path),
+                             "--port", str(port), "--viewer-port", "0"], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        lines = []
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if "/login#code=" in line or not line:
+                break
+        text = "".join(lines)
+        assert "created user 'owner'" in text, text
+        code = re.search(r"/login#code=(\S+)", text).group(1)
+        assert stat.S_IMODE((tmp_path / "users.json").stat().st_mode) == 0o600
+        while time.monotonic() < deadline:
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/api/health", timeout=2)
+                break
+            except OSError:
+                time.sleep(0.3)
+        req = urllib.request.Request(f"http://127.0.0.1:{port}/api/auth/login", method="POST",
+                                     data=json.dumps({"code": code}).encode(),
+                                     headers={"Content-Type": "application/json"})
+        with urllib.request.urlopen(req, timeout=30) as res:
+            assert res.status == 200 and "samesite=strict" in res.headers["set-cookie"].lower()
+            assert json.loads(res.read())["user"]["name"] == OWNER_NAME
+    finally:
+        proc.kill()
+        proc.wait(30)
