@@ -381,6 +381,21 @@ class ControllerSwitch:
     def active(self) -> Any:
         return self._active
 
+    # The step-log header describes the station's own reflex controller (``controller.loop.header_for``).
+    # A session log that contains a policy rollout replays only up to the rollout: the deploy steps
+    # depend on the policy's action stream, which the log does not hold.
+    @property
+    def config(self) -> Any:
+        return self.default.config
+
+    @property
+    def thresholds(self) -> Any:
+        return self.default.thresholds
+
+    @property
+    def memory(self) -> Any:
+        return self.default.memory
+
     @property
     def deploying(self) -> bool:
         return self._active is not self.default

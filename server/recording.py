@@ -118,11 +118,25 @@ class RecordingMixin:
                 "suggested_deformation": outcome.deformed,
                 "outcome_reasons": list(outcome.reasons),
             }
+        log_src = rig.loop.log_path if rig is not None else None
+        step_log = None
+        if log_src is not None:
+            from storage.steplogs import episode_log_name
+
+            step_log = episode_log_name(rec["episode_index"])
         self._saving = {"episode_index": rec["episode_index"], "since_wall_s": self._wall()}
         try:
-            report = self._writer.save_episode()
+            report = self._writer.save_episode(
+                extra_metadata=None if step_log is None else {"step_log": step_log})
         finally:
             self._saving = None
+        if log_src is not None and step_log is not None:
+            try:
+                from storage.steplogs import copy_complete_rows
+
+                copy_complete_rows(log_src, self.dataset_root / step_log)
+            except OSError as exc:  # the episode is saved; only its timing log is missing
+                self._errors.append(f"step log of episode {rec['episode_index']} not kept: {exc}")
         clock = "wall" if rig is not None and rig.station.realtime else "simulated"
         summary = {
             "episode_index": rec["episode_index"],

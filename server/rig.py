@@ -7,6 +7,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 from controller.assembly import (
     CaptureFactories,
@@ -44,6 +45,7 @@ class _Rig:
         on_tick: Callable[[], None],
         hardware: StationHardware,
         capture_factories: CaptureFactories | None = None,
+        log_path: Path | None = None,
     ) -> None:
         """``hardware``: the simulated sensors, shared by every scene of the session (building them
         costs about a second; a scene reset should not). ``capture_factories``: camera capture
@@ -85,7 +87,7 @@ class _Rig:
         self._on_tick = on_tick
         fresh = self.pipeline.fresh_provider(st.clock, 0.5 * cfg.reflex.stale_after_s)
         self.loop = ControlLoop(
-            LoopConfig(period_s=cfg.reflex.period_s, realtime=False, spin_s=0.0, log_path=None),
+            LoopConfig(period_s=cfg.reflex.period_s, realtime=False, spin_s=0.0, log_path=log_path),
             self.switch,
             # Half the staleness horizon: a frame period (33 ms) plus a worker delay of up to ~7 ms
             # passes; beyond that the loop processes the waiting frame itself (acquisition module).

@@ -199,7 +199,10 @@ class StationRuntime(RecordingMixin):
         if self._writer_factory is not None:
             self._writer = self._writer_factory(self.dataset_root)
         else:
+            from storage.recovery import recover_dataset
+
             self.dataset_root.parent.mkdir(parents=True, exist_ok=True)
+            recover_dataset(self.dataset_root)  # an episode a crash or kill left in staging
             self._writer = DatasetWriter(
                 self.dataset_root,
                 station_features(True, image, tactile),
@@ -207,6 +210,10 @@ class StationRuntime(RecordingMixin):
                 enums={"reflex.state": list(reflex_state_names())},
             )
         self._index = open_index(self.config.index_url or default_url(Path(self.config.data_dir)))
+        if self._writer_factory is None:
+            from storage.recovery import sync_index
+
+            sync_index(self._index, self.dataset_root)  # saved (or recovered) but never indexed
 
     def _build_rig(self, seed: int, object_name: str, disturbance: bool) -> _Rig:
         self._generation += 1
@@ -215,8 +222,14 @@ class StationRuntime(RecordingMixin):
         self._clock_samples.clear()
         if self._hardware is None:
             self._hardware = StationHardware(self.config.station)
+        log_path = None
+        if self._writer_factory is None:  # the loop's step log, copied beside each saved episode
+            from storage.steplogs import session_log_path
+
+            log_path = session_log_path(self.dataset_root, self._generation)
+            log_path.parent.mkdir(parents=True, exist_ok=True)
         return _Rig(self.config, seed, object_name, disturbance, self._mode, self._note_tick, self._hardware,
-                    self._capture_factories)
+                    self._capture_factories, log_path)
 
     def _note_tick(self) -> None:
         # Called on the loop thread inside each tick: one deque append, no I/O.

@@ -50,8 +50,10 @@ class EpisodeRecorder:
                  image_shape: tuple[int, int, int] = (480, 640, 3),
                  tactile_shape: tuple[int, int, int] = (240, 320, 3)) -> None:
         from storage.features import reflex_state_names
+        from storage.recovery import recover_dataset, sync_index
 
         self.root = Path(dataset_root)
+        recover_dataset(self.root)  # an episode a crash or kill left in staging
         self._writer = DatasetWriter(
             self.root, station_features(tactile_video, image_shape, tactile_shape),
             enums={"reflex.state": list(reflex_state_names())},
@@ -62,9 +64,15 @@ class EpisodeRecorder:
             from storage.index.schema import open_index
 
             self._index = open_index(index_url)
+            sync_index(self._index, self.root)  # saved (or recovered) but never indexed
         self._open: _Open | None = None
 
     # --- episode lifecycle ------------------------------------------------------------------------
+
+    @property
+    def next_episode_index(self) -> int:
+        """The index the next ``start`` gives (episodes are numbered in save order)."""
+        return self._writer.total_episodes
 
     def start(self, task: str, mode: str, *, operator: str, object_name: str, condition: str, seed: int,
               station_config: dict[str, Any] | None = None, extra: dict[str, Any] | None = None) -> int:

@@ -17,6 +17,7 @@ import socket
 import statistics
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -31,6 +32,8 @@ if not CHROMIUM.exists():
     )
 
 
+NewCode = Callable[[], str]  # issues a fresh one-time login code (what `serve` prints)
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -42,10 +45,14 @@ def server_url(tmp_path_factory: pytest.TempPathFactory):
     import uvicorn
 
     from server.app import ServerSettings, create_app
+    from server.auth import OWNER_NAME, UserStore
     from server.runtime import RuntimeConfig
     from server.viewer import ViewerConfig
 
-    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=tmp_path_factory.mktemp("station")),
+    data = tmp_path_factory.mktemp("station")
+    store = UserStore(data / "users.json")
+    store.ensure_owner()  # what the first `serve` does
+    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=data),
                                     viewer=ViewerConfig(port=_free_port())))
     port = _free_port()
     server = uvicorn.Server(
@@ -57,7 +64,7 @@ def server_url(tmp_path_factory: pytest.TempPathFactory):
     while not server.started:
         assert time.monotonic() < deadline, "server did not start"
         time.sleep(0.1)
-    yield f"http://127.0.0.1:{port}"
+    yield f"http://127.0.0.1:{port}", lambda: store.issue_login_code(OWNER_NAME)
     server.should_exit = True
     thread.join(15)
 
@@ -77,22 +84,33 @@ def _launch(pw):  # type: ignore[no-untyped-def]
     )
 
 
-def _open_console(browser, server_url: str):  # type: ignore[no-untyped-def]
+def _open_console(browser, server: tuple[str, NewCode]):  # type: ignore[no-untyped-def]
+    """A signed-in console page: a fresh one-time login link (what `serve` prints) sets the cookie."""
+    server_url, new_code = server
     page = browser.new_page(viewport={"width": 1500, "height": 1000})
     page.set_default_timeout(60_000)
-    page.goto(server_url + "/console", wait_until="domcontentloaded", timeout=60_000)
+    page.goto(server_url + "/login?next=/console#code=" + new_code(), wait_until="domcontentloaded",
+              timeout=60_000)
+    page.wait_for_url("**/console", timeout=60_000)
     playwright_api.expect(page.locator("#conn")).to_have_text("live", timeout=20_000)
     return page
 
 
-def test_console_records_a_reflex_episode(server_url: str) -> None:
+def test_console_records_a_reflex_episode(server_url: tuple[str, NewCode]) -> None:
+    server_url, new_code = server_url
+    login_code = new_code()
     ARTIFACTS.mkdir(exist_ok=True)
     with playwright_api.sync_playwright() as pw:
         browser = _launch(pw)
         page = browser.new_page(viewport={"width": 1500, "height": 1000})
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
+        # Not signed in: the console sends the browser to /login; the one-time link `serve` prints
+        # (code in the fragment) signs it in with a session cookie and returns to the console.
         page.goto(server_url + "/console", wait_until="domcontentloaded", timeout=60_000)
+        page.wait_for_url("**/login?next=%2Fconsole", timeout=60_000)
+        page.goto(server_url + "/login?next=/console#code=" + login_code, wait_until="domcontentloaded")
+        page.wait_for_url("**/console", timeout=60_000)
         page.set_default_timeout(60_000)
         expect = playwright_api.expect
         expect(page.locator("#conn")).to_have_text("live", timeout=20_000)
@@ -153,7 +171,7 @@ def test_console_records_a_reflex_episode(server_url: str) -> None:
     assert not errors, errors
 
 
-def test_safety_state_and_refused_controls(server_url: str) -> None:
+def test_safety_state_and_refused_controls(server_url: tuple[str, NewCode]) -> None:
     """ARMED / DISARMED / E-STOP are unmistakable; an e-stop disables what it would refuse, and only
     Re-arm clears it (a scripted run requested behind the page's back is refused too)."""
     expect = playwright_api.expect
@@ -197,7 +215,7 @@ def test_safety_state_and_refused_controls(server_url: str) -> None:
         browser.close()
 
 
-def test_health_figures_and_the_saving_state(server_url: str) -> None:
+def test_health_figures_and_the_saving_state(server_url: tuple[str, NewCode]) -> None:
     """Rates over stated windows ("—" without data, never NaN), the simulator's real-time factor, two
     named clocks on the REC line, and a visible saving state between Stop & save and its reply."""
     expect = playwright_api.expect
@@ -285,7 +303,7 @@ def _renderer_targets(page) -> bool:  # type: ignore[no-untyped-def]
     return any(t["type"] == "iframe" and t["url"].startswith("http://localhost:") for t in targets)
 
 
-def test_3d_view_loads_on_demand_and_the_page_stays_responsive(server_url: str) -> None:
+def test_3d_view_loads_on_demand_and_the_page_stays_responsive(server_url: tuple[str, NewCode]) -> None:
     expect = playwright_api.expect
     with playwright_api.sync_playwright() as pw:
         browser = _launch(pw)

@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator
 
 from server.api.labeling import LabelingService, admin, labeling_service
 from server.auth import Principal
+from server.fields import Text
 
 router = APIRouter(prefix="/admin", tags=["label administration"])
 Admin = Annotated[Principal, Depends(admin)]
@@ -35,13 +36,13 @@ MODES = Literal["manual", "reflex", "policy", "policy_arbiter"]
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # no true -> 1, no "3" -> 3
 
 
 class AdjudicateBody(Strict):
     label: Literal["stable", "loose", "drop"]
     deformation: StrictBool = False
-    reason: str = Field(min_length=1, max_length=2000)
+    reason: Text = Field(min_length=1, max_length=2000)
 
     @field_validator("reason")
     @classmethod
@@ -53,11 +54,13 @@ class AdjudicateBody(Strict):
 
 class PoolBody(Strict):
     dataset_id: int = Field(ge=1, le=2**63 - 1)
-    episode_indices: list[Annotated[int, Field(ge=0)]] | None = Field(None, max_length=100_000)
+    episode_indices: list[Annotated[int, Field(ge=0, le=2**31 - 1)]] | None = Field(None, max_length=100_000)
     mode: MODES | None = None
     n: int = Field(30, ge=1, le=100_000)
     export: StrictBool = True
-    output_name: str | None = Field(None, description="new dataset under <data dir>/datasets/")
+    include_interrupted: StrictBool = Field(False, description="also episodes recovered from a crash")
+    output_name: str | None = Field(None, max_length=128,
+                                    description="new dataset under <data dir>/datasets/")
 
     @field_validator("output_name")
     @classmethod
@@ -88,7 +91,7 @@ def _episode_row(ep: Any, dataset: str) -> dict[str, Any]:
         "object": ep.object, "condition": ep.condition, "seed": ep.seed,
         "length_frames": ep.length_frames, "duration_s": ep.duration_s,
         "suggested_outcome": ep.suggested_outcome, "suggested_deformation": ep.suggested_deformation,
-        "cq_frames": ep.cq_frames, "cq_near_frames": ep.cq_near_frames,
+        "interrupted": ep.interrupted, "cq_frames": ep.cq_frames, "cq_near_frames": ep.cq_near_frames,
         "cq_near_occupancy": ep.cq_near_frames / ep.cq_frames if ep.cq_frames else None,
     }
 
@@ -125,7 +128,7 @@ def episodes(
     status: Annotated[Literal["pending", "consensus", "needs_adjudication", "adjudicated"] | None,
                       Query(description="consensus status")] = None,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**63 - 1)] = 0,
 ) -> dict[str, Any]:
     """Every active episode with its labels, consensus status and decision (dataset, index order)."""
     from sqlalchemy import select
@@ -283,7 +286,8 @@ def _screen(service: LabelingService, body: PoolBody, kind: str) -> dict[str, An
         source_root, source_name = Path(dataset.root_path), dataset.name
         try:
             pool = load_pool(session, dataset_id=body.dataset_id, episode_indices=body.episode_indices,
-                             mode=body.mode, rule=service.rule)
+                             mode=body.mode, rule=service.rule,
+                             include_interrupted=body.include_interrupted)
             if kind == "visual":
                 assert isinstance(body, VisualBody)
                 selection = visual_screening(
@@ -296,7 +300,8 @@ def _screen(service: LabelingService, body: PoolBody, kind: str) -> dict[str, An
 
     now = service.utcnow()
     rule = {**selection.rule, "source_dataset": source_name, "source_dataset_id": body.dataset_id,
-            "pool_filter": {"episode_indices": body.episode_indices, "mode": body.mode},
+            "pool_filter": {"episode_indices": body.episode_indices, "mode": body.mode,
+                            "include_interrupted": body.include_interrupted},
             "source_episode_indices": [e.episode_index for e in selection.source],
             "selected_source_episode_indices": selection.selected_episode_indices}
     dest: Path | None = None
@@ -361,7 +366,9 @@ def _export(service: LabelingService, dataset_id: int | None, fmt: str) -> Respo
                     headers={"Content-Disposition": f'attachment; filename="labels.{fmt}"'})
 
 
-@router.get("/labels.csv")
+@router.get("/labels.csv", response_class=Response,
+            responses={200: {"content": {"text/csv": {"schema": {"type": "string"}}},
+                             "description": "CSV, formula-like cells neutralized"}})
 def labels_csv(who: Admin, service: Service, dataset_id: DatasetQuery = None) -> Response:
     """Every current label with its episode's consensus (episode, annotator, label, time, consensus)."""
     return _export(service, dataset_id, "csv")

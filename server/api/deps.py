@@ -6,27 +6,24 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
 
-from server.auth import Principal, Role
-
-
-def _token(request: Request) -> str | None:
-    header = request.headers.get("authorization")
-    if header and header.lower().startswith("bearer "):
-        return header[7:].strip()
-    return request.query_params.get("token")
+from server.auth import SESSION_COOKIE, Principal, Role, bearer
 
 
 def principal(request: Request) -> Principal:
-    token = _token(request)
-    who = request.app.state.auth.resolve(token)
+    """The signed-in user: ``Authorization: Bearer`` or the session cookie (never a URL token)."""
+    token = bearer(request.headers.get("authorization"))
+    cookie = request.cookies.get(SESSION_COOKIE)
+    who = request.app.state.auth.resolve(token, cookie)
     if who is None:
+        hint = (" (tokens in URLs are not accepted)" if "token" in request.query_params else "")
         raise HTTPException(
             401,
             # Worded for the person at the page; the API's mechanics are in docs/server.md.
-            "this token is not valid (mistyped, or its user was removed): sign in with a current token"
-            if token
-            else "sign in first: this station needs a token (an admin creates one with "
-            "`reflex-station users add NAME --role ROLE`)",
+            "this sign-in is not valid (mistyped token, expired session, or the user was removed): "
+            "sign in again with a current token or login link"
+            if token or cookie
+            else "sign in first: open the login link `reflex-station serve` printed (or "
+            f"`reflex-station users login NAME`), or send 'Authorization: Bearer <token>'{hint}",
             headers={"WWW-Authenticate": "Bearer"},
         )
     return who
@@ -34,7 +31,7 @@ def principal(request: Request) -> Principal:
 
 def operator(who: Annotated[Principal, Depends(principal)]) -> Principal:
     """Robot-moving and recording endpoints: operators only."""
-    if who.role is not Role.OPERATOR:
+    if not who.has(Role.OPERATOR):
         raise HTTPException(
             403,
             f"user {who.name!r} has role {who.role.value!r}; only an operator may move the robot or record",
@@ -45,7 +42,7 @@ def operator(who: Annotated[Principal, Depends(principal)]) -> Principal:
 def staff(who: Annotated[Principal, Depends(principal)]) -> Principal:
     """Endpoints that show collection details (mode, task, suggested outcome, labels): never an
     annotator, whose labels must stay blind to them (see ``server.api.labeling``)."""
-    if who.role is Role.ANNOTATOR:
+    if who.has(Role.ANNOTATOR):
         raise HTTPException(
             403, f"user {who.name!r} is an annotator; episode and session details are hidden while labeling",
         )
