@@ -25,6 +25,7 @@ from controller.hardware.interfaces import DeviceError
 from server.api.deps import staff
 from server.api.labeling import LabelingConfig
 from server.auth import USERS_FILE, AuthError, AuthPolicy, Principal, UserStore
+from server.jobs.service import JobsConfig
 from server.runtime import STREAM_NAMES, RuntimeConfig, RuntimeConflict, StationRuntime
 from server.streams import CameraStreams, StreamConfig
 from server.viewer import Viewer3D, ViewerConfig, runtime_source
@@ -41,6 +42,7 @@ class ServerSettings:
     labeling: LabelingConfig = field(default_factory=LabelingConfig)
     viewer: ViewerConfig = field(default_factory=ViewerConfig)
     """3D view (viser) on 127.0.0.1; port 0 (the default here) disables it, ``serve`` enables it."""
+    jobs: JobsConfig = field(default_factory=JobsConfig)
 
 
 def _conflict(_req: Request, exc: Exception) -> JSONResponse:
@@ -98,13 +100,14 @@ def create_app(
         app.add_exception_handler(exc_type, _bad_request)
     _storage_handlers(app)
 
-    from server.api import admin, episodes, labeling, station
+    from server.api import admin, episodes, jobs, labeling, station
     from server.api import streams as stream_api
     from server.ws import router as ws_router
 
-    for module in (station, episodes, stream_api, labeling, admin):
+    for module in (station, episodes, stream_api, labeling, admin, jobs):
         app.include_router(module.router, prefix="/api")
     labeling.install(app, settings)
+    jobs.install(app, settings)
     app.include_router(ws_router)
 
     if (WEB_DIR / "static").is_dir():

@@ -21,6 +21,7 @@ PROG = "reflex-station"
 SUBCOMMAND_MODULES: tuple[str, ...] = (
     "controller.collect",
     "server.serve",
+    "server.jobs.cli",
     "storage.fsck",
     "storage.index.reindex",
 )

@@ -66,7 +66,15 @@ def _settings(args: argparse.Namespace) -> Any:
 
         station_kwargs["station"] = load_station_config(args.config)
     runtime = RuntimeConfig(data_dir=Path(args.data_dir), on_stop=OnStop(args.on_stop), **station_kwargs)
-    return ServerSettings(runtime=runtime, auth_required=args.auth, viewer=_viewer_config(args))
+    return ServerSettings(runtime=runtime, auth_required=args.auth, viewer=_viewer_config(args),
+                          jobs=_jobs_config(args))
+
+
+def _jobs_config(args: argparse.Namespace) -> Any:
+    from server.jobs.service import JobsConfig
+
+    return JobsConfig(backend=args.jobs_backend, ray_address=args.ray_address,
+                      max_concurrent=args.jobs_max_concurrent, lerobot_python=args.lerobot_python).validate()
 
 
 def _viewer_config(args: argparse.Namespace) -> Any:
@@ -135,6 +143,13 @@ def register(subparsers: Any) -> None:
     serve.add_argument(
         "--log-level", default="warning", choices=("critical", "error", "warning", "info", "debug")
     )
+    serve.add_argument("--jobs-backend", choices=("local", "ray"), default="local",
+                       help="where jobs run by default: child processes here, or a Ray cluster (%(default)s)")
+    serve.add_argument("--ray-address", help="Ray cluster's dashboard/job address, e.g. http://127.0.0.1:8265")
+    serve.add_argument("--jobs-max-concurrent", type=int, default=0,
+                       help="local jobs at once (default 0: one per two CPU cores, at least one)")
+    serve.add_argument("--lerobot-python", help="python of a lerobot environment for lerobot-train jobs "
+                       "(default: the venv tests/lerobot_compat/build_venv.sh caches, if built)")
     serve.set_defaults(handler=_serve)
 
     users = subparsers.add_parser(

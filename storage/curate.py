@@ -68,8 +68,14 @@ def export_selection(
     *,
     now: datetime | None = None,
     sleep: Callable[[float], None] = time.sleep,
+    drop_video_keys: Sequence[str] = (),
+    on_progress: Callable[[int, int], None] | None = None,
 ) -> CuratedExport:
-    """Write ``episode_indices`` of ``source_root`` as a new dataset at ``dest_root`` with ``rule``."""
+    """Write ``episode_indices`` of ``source_root`` as a new dataset at ``dest_root`` with ``rule``.
+
+    ``drop_video_keys``: camera streams left out (with their seq/time columns), e.g. the tactile
+    videos for a tactile-free policy. ``on_progress(frames_done, frames_total)`` after each episode.
+    """
     source = Path(source_root).resolve()
     dest = Path(dest_root).resolve()
     indices = [int(i) for i in episode_indices]
@@ -91,9 +97,17 @@ def export_selection(
     deleted = [e.index for e in episodes if e.deleted]
     if deleted:
         raise DatasetError(f"episodes {deleted} are soft-deleted in {source}")
-    features = reader.features
-    video_keys = reader.video_keys
+    unknown = sorted(set(drop_video_keys) - set(reader.video_keys))
+    if unknown:
+        raise DatasetError(f"cannot drop {unknown}: not video streams of {source}")
+    dropped = set(drop_video_keys)
+    for key in drop_video_keys:
+        spec = reader.features[key]
+        dropped.update(k for k in (spec.seq_key, spec.time_key) if k)
+    features = {k: v for k, v in reader.features.items() if k not in dropped}
+    video_keys = [k for k in reader.video_keys if k not in dropped]
     columns = [k for k in features if k not in DEFAULT_FEATURES and k not in video_keys]
+    total_frames = sum(e.length for e in episodes)
     sidecar = reader.sidecar or {}
     video = _video_config(sidecar)
 
@@ -124,6 +138,8 @@ def export_selection(
                     raise DatasetError(f"episode {episode.index}: saved as #{report.episode_index} with "
                                        f"{report.length} of {episode.length} frames")
                 frames += episode.length
+                if on_progress is not None:
+                    on_progress(frames, total_frames)
         record = {
             "format": SELECTION_FORMAT,
             "version": SELECTION_VERSION,
@@ -131,6 +147,7 @@ def export_selection(
             "rule": dict(rule),
             "source_dataset": str(source),
             "source_codebase_version": reader.info.get("codebase_version"),
+            "dropped_video_keys": sorted(drop_video_keys),
             "episodes": [{"episode_index": new, "source_episode_index": e.index, "length": e.length,
                           "task": e.task} for new, e in enumerate(episodes)],
         }

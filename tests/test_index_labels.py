@@ -167,7 +167,7 @@ def test_jobs_move_only_forward(db: IndexDB) -> None:
         assert s.get(Job, job_id).result == {"checkpoint": "ckpt/last"}
         assert s.get(Job, job_id).params == {"policy": "act", "steps": 1000}
     with pytest.raises(IndexRequestError, match="job kind"), db.transaction() as s:
-        create_job(s, "dance", {})
+        create_job(s, "Dance party", {})
     with pytest.raises(IndexRequestError, match="no job"), db.transaction() as s:
         transition_job(s, 999, "running")
 

@@ -70,7 +70,7 @@ def test_every_pooled_connection_has_wal_foreign_keys_and_busy_timeout(db: Index
 
 def test_models_match_the_head_migration(db: IndexDB) -> None:
     with db.engine.connect() as conn:
-        assert current_revision(conn) == head_revision() == "0003"
+        assert current_revision(conn) == head_revision() == "0004_i11"
         context = MigrationContext.configure(conn, opts={"compare_type": True})
         assert compare_metadata(context, Base.metadata) == []
         inspector = inspect(conn)
@@ -123,7 +123,7 @@ def test_bad_enum_values_are_rejected_by_the_database(db: IndexDB, tmp_path: Pat
         text("UPDATE labels SET label = 'great'"),
         text("UPDATE annotators SET role = 'boss'"),
         text("UPDATE datasets SET fps = 0"),
-        insert(Job).values(kind="dance", status="queued", params={}, created_at=T0),
+        insert(Job).values(kind="Dance party", status="queued", params={}, created_at=T0),
         insert(Job).values(kind="train", status="failed", params={}, created_at=T0),  # no error text
     ]
     for stmt in bad:

@@ -76,7 +76,14 @@ class LabelAction(StrEnum):
 
 
 class JobKind(StrEnum):
+    """Kinds known today. The jobs service's registry (``server/jobs``) is the real list: the index
+    accepts any lower-case kind name of 1-16 characters, so a new kind needs no migration."""
+
     TRAIN = "train"
+    LEROBOT_TRAIN = "lerobot-train"
+    EXPORT = "export"
+    EVALUATE = "evaluate"
+    EXPERIMENT = "experiment"
     DEPLOY = "deploy"
     COLLECT = "collect"
 
@@ -87,6 +94,17 @@ class JobStatus(StrEnum):
     SUCCEEDED = "succeeded"
     FAILED = "failed"
     CANCELLED = "cancelled"
+    INTERRUPTED = "interrupted"  # was running when the server died; may be resumed
+
+
+class JobBackend(StrEnum):
+    LOCAL = "local"
+    RAY = "ray"
+
+
+JOB_KIND_NAME_CHECK = ("length(kind) BETWEEN 1 AND 16 AND lower(kind) = kind AND kind NOT LIKE '% %'"
+                       " AND substr(kind, 1, 1) BETWEEN 'a' AND 'z'")
+JOB_KIND_NAME = r"^[a-z][a-z0-9-]{0,15}$"
 
 
 def in_check(column: str, enum: type[Enum]) -> str:
@@ -258,13 +276,15 @@ class LabelEvent(Base):
 class Job(Base):
     __tablename__ = "jobs"
     __table_args__ = (
-        CheckConstraint(in_check("kind", JobKind), name="kind_valid"),
+        CheckConstraint(JOB_KIND_NAME_CHECK, name="kind_valid"),
         CheckConstraint(in_check("status", JobStatus), name="status_valid"),
         CheckConstraint("status <> 'failed' OR error IS NOT NULL", name="failed_has_error"),
         CheckConstraint(
-            "finished_at IS NULL OR status IN ('succeeded', 'failed', 'cancelled')",
+            "finished_at IS NULL OR status IN ('succeeded', 'failed', 'cancelled', 'interrupted')",
             name="finished_is_terminal",
         ),
+        CheckConstraint(in_check("backend", JobBackend), name="backend_valid"),
+        CheckConstraint("attempt >= 1", name="attempt_positive"),
         Index("ix_jobs_status", "status"),
     )
 
@@ -277,3 +297,10 @@ class Job(Base):
     finished_at: Mapped[datetime | None]
     result: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True))
     error: Mapped[str | None] = mapped_column(Text)
+    backend: Mapped[str] = mapped_column(String(16), default=JobBackend.LOCAL.value, server_default="local")
+    launched_by: Mapped[str] = mapped_column(String(255), default="", server_default="")
+    run_dir: Mapped[str | None] = mapped_column(String(4096))  # the job's own directory (log, progress)
+    progress: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True))  # latest record
+    artifacts: Mapped[list[Any] | None] = mapped_column(JSON(none_as_null=True))
+    external_id: Mapped[str | None] = mapped_column(String(255))  # local "pid:start" or Ray submission id
+    attempt: Mapped[int] = mapped_column(default=1, server_default="1")  # +1 per resume

@@ -10,6 +10,7 @@ Values are checked here for readable errors; the database CHECKs stay the backst
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -21,11 +22,13 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
 from storage.index.models import (
+    JOB_KIND_NAME,
     Annotator,
     AnnotatorRole,
     Episode,
     EpisodeStatus,
     Job,
+    JobBackend,
     JobKind,
     JobStatus,
     Label,
@@ -171,16 +174,27 @@ def label_history(session: Session, episode_id: int) -> list[LabelEvent]:
 # ---------------------------------------------------------------------------------------------- jobs
 
 _TRANSITIONS = {
-    JobStatus.QUEUED: {JobStatus.RUNNING, JobStatus.CANCELLED},
-    JobStatus.RUNNING: {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED},
+    JobStatus.QUEUED: {JobStatus.RUNNING, JobStatus.CANCELLED, JobStatus.FAILED},  # failed: would not start
+    JobStatus.RUNNING: {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED, JobStatus.INTERRUPTED},
+    # A resume re-queues the job (the next attempt continues from its last checkpoint).
+    JobStatus.INTERRUPTED: {JobStatus.QUEUED, JobStatus.CANCELLED},
+    JobStatus.FAILED: {JobStatus.QUEUED},
+    JobStatus.CANCELLED: {JobStatus.QUEUED},
 }
 
 
 def create_job(
-    session: Session, kind: JobKind | str, params: Mapping[str, Any], *, now: datetime | None = None
+    session: Session, kind: JobKind | str, params: Mapping[str, Any], *, now: datetime | None = None,
+    backend: JobBackend | str = JobBackend.LOCAL, launched_by: str = "",
 ) -> Job:
-    job = Job(kind=coerce_enum(JobKind, kind, "job kind").value, status=JobStatus.QUEUED.value,
-              params=dict(params), created_at=now or utc_now())
+    name = kind.value if isinstance(kind, JobKind) else str(kind)
+    if not re.match(JOB_KIND_NAME, name):
+        raise IndexRequestError(f"invalid job kind {name!r}: 1-16 of a-z, 0-9, '-', starting with a letter "
+                                f"(known: {', '.join(k.value for k in JobKind)})")
+    job = Job(kind=name, status=JobStatus.QUEUED.value,
+              params=dict(params), created_at=now or utc_now(),
+              backend=coerce_enum(JobBackend, backend, "job backend").value, launched_by=launched_by,
+              attempt=1)
     session.add(job)
     session.flush()
     return job
@@ -195,7 +209,8 @@ def transition_job(
     error: str | None = None,
     now: datetime | None = None,
 ) -> Job:
-    """Move a job along queued -> running -> succeeded/failed/cancelled (no other moves)."""
+    """Move a job along queued -> running -> succeeded/failed/cancelled/interrupted; an interrupted,
+    failed or cancelled job may be re-queued (a resume: attempt + 1). No other moves."""
     target = coerce_enum(JobStatus, status, "job status")
     job = session.get(Job, job_id, with_for_update=True)
     if job is None:
@@ -209,6 +224,9 @@ def transition_job(
     job.status = target.value
     if target is JobStatus.RUNNING:
         job.started_at = at
+    elif target is JobStatus.QUEUED:
+        job.attempt += 1
+        job.started_at = job.finished_at = job.result = job.error = None
     else:
         job.finished_at = at
         job.result = dict(result) if result is not None else None
