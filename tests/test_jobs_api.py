@@ -355,7 +355,7 @@ HOLDER = textwrap.dedent("""
     from jobs_helpers import test_kinds
     from server.jobs.service import JobService, JobsConfig
     service = JobService({url!r}, {data!r}, JobsConfig(poll_period_s=0.1), kinds=test_kinds())
-    job = service.submit("pace", {{"steps": 40, "period_s": 0.05}}, "op")
+    job = service.submit("pace", {{"steps": 120, "period_s": 0.05}}, "op")
     while (service.get(job["id"])["progress"] or {{}}).get("step", 0) < 5:
         time.sleep(0.05)
     print(job["id"], flush=True)
@@ -383,18 +383,18 @@ def test_a_server_that_dies_leaves_an_interrupted_job_that_resumes_from_its_chec
     try:
         job = st.job(job_id)  # the first request starts the new server's service: recovery
         assert job["state"] == "interrupted" and job["can_resume"], job
-        assert "server stopped" in job["result"]["reason"]
-        assert not _alive(pids["child"]) and not _alive(pids["grandchild"])  # the orphan was ended
+        assert "server stopped" in job["result"]["reason"], job
+        assert not _alive(pids["child"]) and not _alive(pids["grandchild"]), pids  # the orphan was ended
         checkpoint = json.loads((run_dir / "checkpoint.json").read_text())["step"]
-        assert 5 <= checkpoint < 40
+        assert 5 <= checkpoint < 120, checkpoint
         resumed = st.client.post(f"/api/jobs/{job_id}/resume", headers=st.auth("op")).json()
         assert resumed["state"] == "queued" and resumed["attempt"] == 2
         done = st.wait_state(job_id, "succeeded", "failed")
-        assert done["state"] == "succeeded" and done["progress"]["step"] == 40
+        assert done["state"] == "succeeded" and done["progress"]["step"] == 120, done
         log = st.client.get(f"/api/jobs/{job_id}/log", headers=st.auth("op")).json()["text"]
-        assert f"pace: steps {checkpoint + 1}..40" in log  # continued, not restarted
+        assert f"pace: steps {checkpoint + 1}..120" in log, log  # continued, not restarted
         records = [json.loads(x) for x in (run_dir / "progress.jsonl").read_text().splitlines()]
-        assert sorted({r["step"] for r in records}) == list(range(1, 41))
+        assert sorted({r["step"] for r in records}) == list(range(1, 121))
     finally:
         st.service.close()
 
