@@ -74,6 +74,7 @@ def _jobs_config(args: argparse.Namespace) -> Any:
     from server.jobs.service import JobsConfig
 
     return JobsConfig(backend=args.jobs_backend, ray_address=args.ray_address,
+                      ray_token_file=Path(args.ray_token_file) if args.ray_token_file else None,
                       max_concurrent=args.jobs_max_concurrent, lerobot_python=args.lerobot_python).validate()
 
 
@@ -146,6 +147,7 @@ def register(subparsers: Any) -> None:
     serve.add_argument("--jobs-backend", choices=("local", "ray"), default="local",
                        help="where jobs run by default: child processes here, or a Ray cluster (%(default)s)")
     serve.add_argument("--ray-address", help="Ray cluster's dashboard/job address, e.g. http://127.0.0.1:8265")
+    serve.add_argument("--ray-token-file", help="the Ray cluster's auth token (default: $RAY_AUTH_TOKEN_PATH)")
     serve.add_argument("--jobs-max-concurrent", type=int, default=0,
                        help="local jobs at once (default 0: one per two CPU cores, at least one)")
     serve.add_argument("--lerobot-python", help="python of a lerobot environment for lerobot-train jobs "

@@ -216,12 +216,15 @@ class RayBackend:
 
     name = "ray"
 
-    def __init__(self, address: str, *, entrypoint_num_cpus: float | None = None) -> None:
+    def __init__(self, address: str, *, token: str | None = None, entrypoint_num_cpus: float | None = None
+                 ) -> None:
         from ray.job_submission import JobSubmissionClient
 
         self.address = address
         self.entrypoint_num_cpus = entrypoint_num_cpus
-        self.client = JobSubmissionClient(address)
+        # Ray's token authentication (on by default since Ray 2.5x): the cluster's token as a bearer.
+        headers = {"Authorization": f"Bearer {token}"} if token else None
+        self.client = JobSubmissionClient(address, headers=headers)
 
     def start(self, launch: Launch) -> str:
         import shlex

@@ -56,6 +56,8 @@ class JobsConfig:
     poll_period_s: float = 0.5
     cancel_grace_s: float = 5.0
     lerobot_python: str | None = None
+    ray_token_file: Path | None = None
+    """The Ray cluster's auth token (``ray get-auth-token``); None: ``RAY_AUTH_TOKEN_PATH`` or none."""
     jobs_dir: Path | None = None
     python: str = field(default_factory=lambda: sys.executable)
 
@@ -174,7 +176,7 @@ class JobService:
                         raise JobRefused(409, "no Ray cluster configured: start the server with "
                                               "--ray-address http://HOST:8265")
                     try:
-                        self._backends[name] = RayBackend(self.config.ray_address)
+                        self._backends[name] = RayBackend(self.config.ray_address, token=self._ray_token())
                     except ImportError:
                         raise JobRefused(409, "the ray backend needs Ray: pip install 'ray[default]'") from None
                     except Exception as exc:
@@ -183,6 +185,15 @@ class JobService:
                 else:
                     raise JobRefused(422, f"unknown backend {name!r}")
             return self._backends[name]
+
+    def _ray_token(self) -> str | None:
+        path = self.config.ray_token_file or os.environ.get("RAY_AUTH_TOKEN_PATH")
+        if not path:
+            return None
+        try:
+            return Path(path).read_text().strip() or None
+        except OSError as exc:
+            raise JobRefused(409, f"cannot read the Ray token file {path}: {exc}") from None
 
     # ------------------------------------------------------------------------------------- requests
 
