@@ -30,6 +30,7 @@ SelectionId = Annotated[int | None, Field(ge=1, le=2**63 - 1, description="a scr
 OutputName = Annotated[str | None, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")]
 Steps = Annotated[int, Field(ge=1, le=100_000_000)]
 Seed = Annotated[int, Field(ge=0, le=2**32 - 1)]
+Override = Annotated[str, Field(pattern=r"^[a-z_][a-z0-9_.]*=[^\s=]+$", max_length=256)]
 PROGRESS = "progress.jsonl"
 
 
@@ -127,6 +128,8 @@ class TrainParams:
     device: Literal["auto", "cpu", "cuda"] = "auto"
     val_every: Annotated[int | None, Field(ge=1)] = None
     ckpt_every: Annotated[int | None, Field(ge=1)] = None
+    overrides: Annotated[list[Override], Field(max_length=64)] = field(default_factory=list)
+    """``KEY=VALUE`` config overrides passed as ``--set`` (e.g. ``dim_model=64``)."""
 
 
 def _train_runs(params: TrainParams, run_dir: Path) -> list[Path]:
@@ -162,6 +165,8 @@ def _train_command(params: TrainParams, ctx: JobContext) -> list[str]:
         argv += ["--val-every", str(params.val_every)]
     if params.ckpt_every is not None:
         argv += ["--ckpt-every", str(params.ckpt_every)]
+    for item in params.overrides:
+        argv += ["--set", item]
     if ctx.resume:
         argv.append("--resume")
     return argv
