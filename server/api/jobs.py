@@ -60,6 +60,12 @@ def kinds(who: Staff, service: Service) -> dict[str, Any]:
     return {**service.info(), "kind_specs": service.kinds_json()}
 
 
+@router.get("/sources")
+def sources(who: Staff, service: Service) -> dict[str, Any]:
+    """What a job can train on or export: indexed datasets and screened selections."""
+    return service.sources()
+
+
 @router.get("")
 def list_jobs(who: Staff, service: Service, state: STATES | None = None,
               kind: Annotated[str | None, Query(max_length=16)] = None,

@@ -342,6 +342,26 @@ class JobService:
             raise JobRefused(404, f"no file {relative!r} in job {job_id}'s run directory")
         return path
 
+    def sources(self) -> dict[str, Any]:
+        from sqlalchemy import func, select
+
+        from storage.index.adjudication import CuratedSelection
+        from storage.index.models import Dataset, Episode
+
+        with self.index.session() as session:
+            datasets = session.execute(
+                select(Dataset, func.count(Episode.id)).outerjoin(
+                    Episode, (Episode.dataset_id == Dataset.id) & (Episode.status == "active"))
+                .group_by(Dataset.id).order_by(Dataset.id)).all()
+            selections = session.execute(select(CuratedSelection).order_by(CuratedSelection.id)).scalars().all()
+            return {
+                "datasets": [{"id": d.id, "name": d.name, "root": d.root_path, "episodes": int(n)}
+                             for d, n in datasets],
+                "selections": [{"id": s.id, "kind": s.kind, "episodes": len(s.selected_episode_ids),
+                                "output_root": s.output_root, "created_at": _iso(s.created_at)}
+                               for s in selections],
+            }
+
     def kinds_json(self) -> list[dict[str, Any]]:
         return [{"kind": k.name, "description": k.description, "resumable": k.resumable,
                  "params_schema": k.schema()} for k in self.kinds]

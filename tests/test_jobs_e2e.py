@@ -1,0 +1,145 @@
+"""Real-browser test of the Jobs page (Playwright + Debian's chromium, never ``playwright install``).
+
+A live uvicorn server (station runtime not started: lifespan off) with the jobs service. On the
+page, tokenless on loopback (the local operator): a bad launch shows the field's error; an export
+job is launched from the form and watched to the end (state, progress bar, artifact); a job that
+reports a loss (``pace``, a real small program) draws the live loss curve, shows its log and is
+cancelled from the table; with ``policy`` merged, a short training job is launched and watched to
+the end with its checkpoint links. Skipped when Playwright or /usr/bin/chromium is missing.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from jobs_helpers import DATASET, index_dataset, test_kinds, write_tiny_dataset
+
+CHROMIUM = Path("/usr/bin/chromium")
+ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
+
+playwright_api = pytest.importorskip("playwright.sync_api")
+if not CHROMIUM.exists():
+    pytest.skip("needs Debian's chromium at /usr/bin/chromium (apt-get install -y chromium)",
+                allow_module_level=True)
+
+
+@dataclass
+class Live:
+    url: str
+    app: object
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
+    import uvicorn
+
+    from server.app import ServerSettings, create_app
+    from server.jobs.service import JobsConfig, JobService
+    from server.jobs.ray_head import free_port
+    from server.runtime import RuntimeConfig
+
+    data = tmp_path_factory.mktemp("jobs-e2e")
+    root = write_tiny_dataset(data / "datasets" / DATASET, episodes=4, frames=14)
+    index_dataset(data, root)
+    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=data)))
+    app.state.jobs = JobService(app.state.jobs.index_url, data, JobsConfig(poll_period_s=0.2), kinds=test_kinds())
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="off"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        assert time.monotonic() < deadline, "server did not start"
+        time.sleep(0.1)
+    yield Live(f"http://127.0.0.1:{port}", app)
+    server.should_exit = True
+    thread.join(15)
+    app.state.jobs.close()
+
+
+@pytest.fixture
+def page(live: Live):  # type: ignore[no-untyped-def]
+    with playwright_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=["--no-sandbox"])
+        pg = browser.new_page(viewport={"width": 1400, "height": 1000})
+        errors: list[str] = []
+        pg.on("pageerror", lambda e: errors.append(str(e)))
+        pg.goto(f"{live.url}/jobs")
+        pg.wait_for_selector("#work:not([hidden])")
+        yield pg
+        assert not errors, errors
+        browser.close()
+
+
+def _row(page, job_id: int):  # type: ignore[no-untyped-def]
+    return page.locator(f'#jobs-table tr[data-job-id="{job_id}"]')
+
+
+def _newest_job_id(page) -> int:  # type: ignore[no-untyped-def]
+    page.wait_for_selector("#jobs-table tbody tr")
+    return int(page.locator("#jobs-table tbody tr").first.get_attribute("data-job-id"))
+
+
+def test_launch_an_export_and_watch_it_finish(page, live: Live) -> None:  # type: ignore[no-untyped-def]
+    page.select_option("#kind", "train")
+    page.fill("#steps", "0")
+    page.click("#launch")
+    page.wait_for_function("() => document.getElementById('launch-error').textContent !== ''")
+    assert "params.steps" in page.locator("#launch-error").inner_text(), page.locator("#launch-error").inner_text()
+    assert page.locator("#jobs-table tbody tr").count() == 0  # nothing was stored
+
+    page.select_option("#kind", "export")
+    page.select_option("#source", f"d:{DATASET}")
+    page.select_option("#variant", "reflex")  # tactile-free: the tactile videos are left out
+    page.click("#launch")
+    job_id = _newest_job_id(page)
+    page.wait_for_selector(f'#jobs-table tr[data-job-id="{job_id}"][data-state="succeeded"]', timeout=120_000)
+    row = _row(page, job_id)
+    assert row.locator("progress").evaluate("b => b.value") == 1
+    assert row.locator(".step").inner_text() == "56 / 56"
+    page.wait_for_function("() => document.getElementById('artifacts').textContent.includes('export-job-')")
+    assert "exported 4 episodes (56 frames)" in page.locator("#log").inner_text()
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "jobs-export.png"), full_page=True)
+
+
+def test_a_running_job_draws_its_loss_curve_and_is_cancelled(page, live: Live) -> None:  # type: ignore[no-untyped-def]
+    page.select_option("#kind", "pace")
+    page.fill("#steps", "3000")
+    page.click("#launch")
+    job_id = _newest_job_id(page)
+    page.wait_for_selector(f'#jobs-table tr[data-job-id="{job_id}"][data-state="running"]', timeout=60_000)
+    page.wait_for_function("() => Number(document.getElementById('loss-plot').dataset.points) >= 5",
+                           timeout=60_000)  # live points over server-sent events
+    eta = _row(page, job_id).locator(".eta").inner_text()
+    assert eta.endswith(("s", "min", "h")), eta
+    page.wait_for_function("() => document.getElementById('log').textContent.includes('pace: steps 1..3000')")
+    _row(page, job_id).locator('button[data-action="cancel"]').click()
+    page.wait_for_selector(f'#jobs-table tr[data-job-id="{job_id}"][data-state="cancelled"]', timeout=30_000)
+    assert _row(page, job_id).locator('button[data-action="resume"]').count() == 1
+    page.screenshot(path=str(ARTIFACTS / "jobs-loss-curve.png"), full_page=True)
+
+
+def test_launch_a_short_training_job_and_watch_it_finish(page, live: Live) -> None:  # type: ignore[no-untyped-def]
+    pytest.importorskip("policy.train")
+    from test_jobs_train import TINY
+
+    page.select_option("#kind", "train")
+    page.select_option("#source", f"d:{DATASET}")
+    page.select_option("#variant", "reflex+dyn")
+    page.fill("#seeds", "7")
+    page.fill("#steps", "10")
+    page.fill("#overrides", " ".join([*TINY, "val_every=5", "ckpt_every=5"]))
+    page.click("#launch")
+    job_id = _newest_job_id(page)
+    page.wait_for_selector(f'#jobs-table tr[data-job-id="{job_id}"][data-state="succeeded"]', timeout=600_000)
+    assert _row(page, job_id).locator(".step").inner_text() == "10 / 10"
+    page.wait_for_function("() => Number(document.getElementById('loss-plot').dataset.points) >= 2")
+    links = page.locator("#artifacts a")
+    assert links.count() >= 2 and "model.safetensors" in links.first.get_attribute("href")
+    page.screenshot(path=str(ARTIFACTS / "jobs-train.png"), full_page=True)
