@@ -147,7 +147,8 @@ def register(subparsers: Any) -> None:
     serve.add_argument("--jobs-backend", choices=("local", "ray"), default="local",
                        help="where jobs run by default: child processes here, or a Ray cluster (%(default)s)")
     serve.add_argument("--ray-address", help="Ray cluster's dashboard/job address, e.g. http://127.0.0.1:8265")
-    serve.add_argument("--ray-token-file", help="the Ray cluster's auth token (default: $RAY_AUTH_TOKEN_PATH)")
+    serve.add_argument("--ray-token-file",
+                       help="the Ray cluster's auth token file (default: $RAY_AUTH_TOKEN_PATH)")
     serve.add_argument("--jobs-max-concurrent", type=int, default=0,
                        help="local jobs at once (default 0: one per two CPU cores, at least one)")
     serve.add_argument("--lerobot-python", help="python of a lerobot environment for lerobot-train jobs "

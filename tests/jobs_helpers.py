@@ -26,15 +26,31 @@ class PaceParams:
 
 
 def _pace_command(p: PaceParams, ctx: JobContext) -> list[str]:
-    argv = [ctx.python, str(PACE), "--steps", str(p.steps), "--period-s", str(p.period_s),
-            "--run", str(ctx.run_dir), "--fail-at", str(p.fail_at)]
+    argv = [
+        ctx.python,
+        str(PACE),
+        "--steps",
+        str(p.steps),
+        "--period-s",
+        str(p.period_s),
+        "--run",
+        str(ctx.run_dir),
+        "--fail-at",
+        str(p.fail_at),
+    ]
     return argv + (["--resume"] if ctx.resume else [])
 
 
 PACE_KIND = JobKind(
-    name="pace", params_type=PaceParams, command=_pace_command,
-    progress_files=lambda p, run: [run / "progress.jsonl"], total_steps=lambda p: p.steps,
-    artifacts=lambda p, run: [], resumable=True, description="test program: counts steps")
+    name="pace",
+    params_type=PaceParams,
+    command=_pace_command,
+    progress_files=lambda p, run: [run / "progress.jsonl"],
+    total_steps=lambda p: p.steps,
+    artifacts=lambda p, run: [],
+    resumable=True,
+    description="test program: counts steps",
+)
 
 
 def test_kinds() -> list[JobKind]:
@@ -63,8 +79,9 @@ def index_dataset(data_dir: Path, root: Path) -> int:
         return reindex(session, root, reader_source(root)).dataset_id
 
 
-def wait_for(predicate: Callable[[], Any], timeout_s: float = 60.0, period_s: float = 0.1,
-             what: str = "condition") -> Any:
+def wait_for(
+    predicate: Callable[[], Any], timeout_s: float = 60.0, period_s: float = 0.1, what: str = "condition"
+) -> Any:
     deadline = time.monotonic() + timeout_s
     while True:
         value = predicate()

@@ -9,6 +9,7 @@ starts a grandchild), used where a test needs a job that runs for a while.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -43,7 +44,9 @@ class Station:
     def auth(self, user: str) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.tokens[user]}"}
 
-    def submit(self, kind: str, params: dict[str, Any], user: str = "op", expect: int = 201) -> dict[str, Any]:
+    def submit(
+        self, kind: str, params: dict[str, Any], user: str = "op", expect: int = 201
+    ) -> dict[str, Any]:
         r = self.client.post("/api/jobs", json={"kind": kind, "params": params}, headers=self.auth(user))
         assert r.status_code == expect, r.text
         return r.json()
@@ -54,8 +57,11 @@ class Station:
         return r.json()
 
     def wait_state(self, job_id: int, *states: str, timeout_s: float = 90) -> dict[str, Any]:
-        return wait_for(lambda: (lambda j: j if j["state"] in states else None)(self.job(job_id)),
-                        timeout_s, what=f"job {job_id} to become {'/'.join(states)}")
+        return wait_for(
+            lambda: (lambda j: j if j["state"] in states else None)(self.job(job_id)),
+            timeout_s,
+            what=f"job {job_id} to become {'/'.join(states)}",
+        )
 
 
 @pytest.fixture(scope="module")
@@ -75,14 +81,13 @@ def make_station(tmp_path: Path, template: Path, **config: Any) -> Station:
     store = UserStore(data / "users.json")
     tokens = {}
     for name, role in (("op", "operator"), ("chief", "admin"), ("ann", "annotator")):
-        try:
+        with contextlib.suppress(ValueError):  # a second station on the same data dir: users exist
             tokens[name] = store.add(name, role)
-        except ValueError:
-            pass
     app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=data)))
     # The app's service, with the test kind beside the built-in ones (same index, same data dir).
-    service = JobService(app.state.jobs.index_url, data, JobsConfig(poll_period_s=0.1, **config),
-                         kinds=test_kinds())
+    service = JobService(
+        app.state.jobs.index_url, data, JobsConfig(poll_period_s=0.1, **config), kinds=test_kinds()
+    )
     app.state.jobs = service
     return Station(TestClient(app), service, data, tokens)
 
@@ -109,8 +114,10 @@ def test_export_job_runs_to_success_with_progress_log_and_artifact(station: Stat
     from storage.index.models import Dataset
     from storage.reader import DatasetReader
 
-    job = station.submit("export", {"dataset": DATASET, "episodes": [1, 0], "drop_tactile_video": True,
-                                    "output_name": "lean-copy"})
+    job = station.submit(
+        "export",
+        {"dataset": DATASET, "episodes": [1, 0], "drop_tactile_video": True, "output_name": "lean-copy"},
+    )
     assert job["state"] == "queued" and job["launched_by"] == "op" and job["kind"] == "export"
     assert job["params"]["episodes"] == [1, 0] and job["attempt"] == 1
     done = station.wait_state(job["id"], "succeeded", "failed")
@@ -129,13 +136,18 @@ def test_export_job_runs_to_success_with_progress_log_and_artifact(station: Stat
         assert s.query(Dataset).filter_by(name="lean-copy").count() == 1
     log = station.client.get(f"/api/jobs/{job['id']}/log", headers=station.auth("chief")).json()
     assert "exported 2 episodes (24 frames)" in log["text"] and log["size_bytes"] > 0
-    points = station.client.get(f"/api/jobs/{job['id']}/progress", headers=station.auth("op")).json()["points"]
+    points = station.client.get(f"/api/jobs/{job['id']}/progress", headers=station.auth("op")).json()[
+        "points"
+    ]
     assert [p["step"] for p in points] == [12, 24]
     listed = station.client.get("/api/jobs?state=succeeded", headers=station.auth("op")).json()
     assert listed["total"] == 1 and listed["jobs"][0]["id"] == job["id"]
     # A second export to the same name is refused on submit, naming the field.
-    r = station.client.post("/api/jobs", json={"kind": "export", "params": {"dataset": DATASET,
-                                                                            "output_name": "lean-copy"}})
+    r = station.client.post(
+        "/api/jobs",
+        json={"kind": "export", "params": {"dataset": DATASET, "output_name": "lean-copy"}},
+        headers=station.auth("op"),
+    )
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "params", "output_name"]
 
 
@@ -160,24 +172,28 @@ def test_export_of_a_screened_selection(station: Station) -> None:
 # ---------------------------------------------------------------------------------------- validation
 
 
-@pytest.mark.parametrize(("kind", "params", "loc"), [
-    ("train", {"dataset": DATASET, "steps": 0}, ["steps"]),
-    ("train", {"dataset": DATASET, "seeds": [1, -3]}, ["seeds", 1]),
-    ("train", {"dataset": DATASET, "seeds": [4, 4]}, ["seeds"]),
-    ("train", {"dataset": DATASET, "variant": "rgb-only"}, ["variant"]),
-    ("train", {"dataset": DATASET, "stpes": 10}, ["stpes"]),
-    ("train", {"dataset": "no-such-dataset"}, ["dataset"]),
-    ("train", {}, ["dataset"]),
-    ("train", {"dataset": DATASET, "variant": "screened-manual"}, ["selection_id"]),
-    ("train", {"selection_id": 999}, ["selection_id"]),
-    ("lerobot-train", {"dataset": DATASET, "variant": "reflex+dyn"}, ["variant"]),
-    ("lerobot-train", {"dataset": DATASET, "extra_args": ["; rm -rf /"]}, ["extra_args", 0]),
-    ("export", {"dataset": DATASET, "episodes": [0, 7]}, ["episodes"]),
-    ("export", {"dataset": DATASET, "output_name": "../escape"}, ["output_name"]),
-    ("pace", {"steps": "many"}, ["steps"]),
-])
+@pytest.mark.parametrize(
+    ("kind", "params", "loc"),
+    [
+        ("train", {"dataset": DATASET, "steps": 0}, ["steps"]),
+        ("train", {"dataset": DATASET, "seeds": [1, -3]}, ["seeds", 1]),
+        ("train", {"dataset": DATASET, "seeds": [4, 4]}, ["seeds"]),
+        ("train", {"dataset": DATASET, "variant": "rgb-only"}, ["variant"]),
+        ("train", {"dataset": DATASET, "stpes": 10}, ["stpes"]),
+        ("train", {"dataset": "no-such-dataset"}, ["dataset"]),
+        ("train", {}, ["dataset"]),
+        ("train", {"dataset": DATASET, "variant": "screened-manual"}, ["selection_id"]),
+        ("train", {"selection_id": 999}, ["selection_id"]),
+        ("lerobot-train", {"dataset": DATASET, "variant": "reflex+dyn"}, ["variant"]),
+        ("lerobot-train", {"dataset": DATASET, "extra_args": ["; rm -rf /"]}, ["extra_args", 0]),
+        ("export", {"dataset": DATASET, "episodes": [0, 7]}, ["episodes"]),
+        ("export", {"dataset": DATASET, "output_name": "../escape"}, ["output_name"]),
+        ("pace", {"steps": "many"}, ["steps"]),
+    ],
+)
 def test_bad_parameters_get_422_naming_the_field_and_store_nothing(
-        station: Station, kind: str, params: dict[str, Any], loc: list[Any]) -> None:
+    station: Station, kind: str, params: dict[str, Any], loc: list[Any]
+) -> None:
     r = station.client.post("/api/jobs", json={"kind": kind, "params": params}, headers=station.auth("op"))
     assert r.status_code == 422, r.text
     detail = r.json()["detail"]
@@ -190,7 +206,9 @@ def test_unknown_kind_and_backend_and_body_errors(station: Station) -> None:
     c, h = station.client, station.auth("op")
     r = c.post("/api/jobs", json={"kind": "dance", "params": {}}, headers=h)
     assert r.status_code == 422 and "unknown job kind 'dance'" in r.json()["detail"][0]["msg"]
-    r = c.post("/api/jobs", json={"kind": "export", "params": {"dataset": DATASET}, "backend": "ray"}, headers=h)
+    r = c.post(
+        "/api/jobs", json={"kind": "export", "params": {"dataset": DATASET}, "backend": "ray"}, headers=h
+    )
     assert r.status_code == 409 and "--ray-address" in r.json()["detail"]
     assert c.post("/api/jobs", json={"kind": "export", "extra": 1}, headers=h).status_code == 422
     assert c.post("/api/jobs", json={"kind": "export", "params": [1]}, headers=h).status_code == 422
@@ -215,24 +233,42 @@ def test_annotators_get_nothing_admins_and_operators_everything(station: Station
     assert job["launched_by"] == "chief"
     station.wait_state(job["id"], "succeeded")
     jid = job["id"]
-    routes = [("get", "/api/jobs"), ("post", "/api/jobs"), ("get", "/api/jobs/kinds"), ("get", f"/api/jobs/{jid}"),
-              ("post", f"/api/jobs/{jid}/cancel"), ("post", f"/api/jobs/{jid}/resume"),
-              ("get", f"/api/jobs/{jid}/log"), ("get", f"/api/jobs/{jid}/progress"),
-              ("get", f"/api/jobs/{jid}/events"), ("get", f"/api/jobs/{jid}/files/progress.jsonl")]
+    routes = [
+        ("get", "/api/jobs"),
+        ("post", "/api/jobs"),
+        ("get", "/api/jobs/kinds"),
+        ("get", f"/api/jobs/{jid}"),
+        ("post", f"/api/jobs/{jid}/cancel"),
+        ("post", f"/api/jobs/{jid}/resume"),
+        ("get", f"/api/jobs/{jid}/log"),
+        ("get", f"/api/jobs/{jid}/progress"),
+        ("get", f"/api/jobs/{jid}/events"),
+        ("get", f"/api/jobs/{jid}/files/progress.jsonl"),
+    ]
     for method, path in routes:
         kwargs = {"json": {"kind": "pace", "params": {}}} if method == "post" and path == "/api/jobs" else {}
         r = getattr(c, method)(path, headers=station.auth("ann"), **kwargs)
         assert r.status_code == 403, (path, r.status_code)
-        assert getattr(c, method)(path, headers={"Authorization": "Bearer wrong"}, **kwargs).status_code == 401
+        assert (
+            getattr(c, method)(path, headers={"Authorization": "Bearer wrong"}, **kwargs).status_code == 401
+        )
     assert c.get("/api/jobs", headers=station.auth("ann")).status_code == 403
     for user in ("op", "chief"):
         assert c.get(f"/api/jobs/{jid}", headers=station.auth(user)).status_code == 200
-    # Tokenless on loopback with auth off is the built-in local operator.
-    assert c.get("/api/jobs").status_code == 200
+    if not station.client.app.state.auth.required:  # auth off on loopback: the local operator
+        assert c.get("/api/jobs").status_code == 200
     schema = c.get("/openapi.json").json()["paths"]
-    for path in ("/api/jobs", "/api/jobs/kinds", "/api/jobs/{job_id}", "/api/jobs/{job_id}/cancel",
-                 "/api/jobs/{job_id}/resume", "/api/jobs/{job_id}/log", "/api/jobs/{job_id}/progress",
-                 "/api/jobs/{job_id}/events", "/api/jobs/{job_id}/files/{path}"):
+    for path in (
+        "/api/jobs",
+        "/api/jobs/kinds",
+        "/api/jobs/{job_id}",
+        "/api/jobs/{job_id}/cancel",
+        "/api/jobs/{job_id}/resume",
+        "/api/jobs/{job_id}/log",
+        "/api/jobs/{job_id}/progress",
+        "/api/jobs/{job_id}/events",
+        "/api/jobs/{job_id}/files/{path}",
+    ):
         assert path in schema, path
 
 
@@ -254,7 +290,7 @@ def test_cancel_ends_the_whole_process_tree(station: Station) -> None:
     wait_for(lambda: (station.job(job["id"])["progress"] or {}).get("step", 0) >= 3, 60, what="progress")
     running = station.job(job["id"])
     assert running["state"] == "running" and running["can_cancel"]
-    assert 0 < running["progress"]["eta_s"] and running["progress"]["metrics"]["loss"] > 0
+    assert running["progress"]["eta_s"] > 0 and running["progress"]["metrics"]["loss"] > 0
     pids = json.loads((Path(running["run_dir"]) / "pids.json").read_text())
     assert _alive(pids["child"]) and _alive(pids["grandchild"])
     nice = int(Path(f"/proc/{pids['child']}/stat").read_text().rsplit(")", 1)[1].split()[16])
@@ -364,12 +400,16 @@ HOLDER = textwrap.dedent("""
 
 
 def test_a_server_that_dies_leaves_an_interrupted_job_that_resumes_from_its_checkpoint(
-        tmp_path: Path, template: Path) -> None:
+    tmp_path: Path, template: Path
+) -> None:
     st = make_station(tmp_path, template)
     url = st.service.index_url
     holder = subprocess.Popen(
         [sys.executable, "-c", HOLDER.format(tests=str(ROOT / "tests"), url=url, data=str(st.data))],
-        stdout=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        stdout=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
     try:
         job_id = int(holder.stdout.readline())
         run_dir = st.data / "jobs" / f"job-{job_id:06d}"
@@ -403,8 +443,12 @@ def test_a_clean_shutdown_interrupts_running_local_jobs(tmp_path: Path, template
     st = make_station(tmp_path, template)
     job = st.submit("pace", {"steps": 2000, "period_s": 0.05})
     st.wait_state(job["id"], "running")
-    pids = wait_for(lambda: (p := Path(st.job(job["id"])["run_dir"]) / "pids.json").exists() and
-                    json.loads(p.read_text()), 30)
+    pids = wait_for(
+        lambda: (
+            (p := Path(st.job(job["id"])["run_dir"]) / "pids.json").exists() and json.loads(p.read_text())
+        ),
+        30,
+    )
     st.service.close()
     assert not _alive(pids["child"])
     again = make_station(tmp_path, template)
@@ -434,12 +478,21 @@ def test_jobs_written_before_the_jobs_service_survive_the_upgrade(tmp_path: Path
     engine = create_index_engine(url)
     upgrade(engine, "0003")
     with engine.begin() as conn:
-        conn.execute(text("INSERT INTO jobs (kind, status, params, created_at, finished_at, error) VALUES "
-                          "('train', 'failed', '{\"steps\": 5}', '2026-05-01 12:00:00.000000', "
-                          "'2026-05-01 13:00:00.000000', 'out of memory')"))
+        conn.execute(
+            text(
+                "INSERT INTO jobs (kind, status, params, created_at, finished_at, error) VALUES "
+                "('train', 'failed', '{\"steps\": 5}', '2026-05-01 12:00:00.000000', "
+                "'2026-05-01 13:00:00.000000', 'out of memory')"
+            )
+        )
     engine.dispose()
     with open_index(url) as db, db.session() as s:
         (job,) = s.query(Job).all()
-        assert (job.kind, job.status, job.params, job.error) == ("train", "failed", {"steps": 5}, "out of memory")
+        assert (job.kind, job.status, job.params, job.error) == (
+            "train",
+            "failed",
+            {"steps": 5},
+            "out of memory",
+        )
         assert job.finished_at == datetime(2026, 5, 1, 13, tzinfo=UTC)
         assert (job.backend, job.attempt, job.launched_by) == ("local", 1, "")

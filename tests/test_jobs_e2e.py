@@ -1,7 +1,7 @@
 """Real-browser test of the Jobs page (Playwright + Debian's chromium, never ``playwright install``).
 
 A live uvicorn server (station runtime not started: lifespan off) with the jobs service. On the
-page, tokenless on loopback (the local operator): a bad launch shows the field's error; an export
+page, signed in as an operator: a bad launch shows the field's error; an export
 job is launched from the form and watched to the end (state, progress bar, artifact); a job that
 reports a loss (``pace``, a real small program) draws the live loss curve, shows its log and is
 cancelled from the table; with ``policy`` merged, a short training job is launched and watched to
@@ -24,14 +24,16 @@ ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
 
 playwright_api = pytest.importorskip("playwright.sync_api")
 if not CHROMIUM.exists():
-    pytest.skip("needs Debian's chromium at /usr/bin/chromium (apt-get install -y chromium)",
-                allow_module_level=True)
+    pytest.skip(
+        "needs Debian's chromium at /usr/bin/chromium (apt-get install -y chromium)", allow_module_level=True
+    )
 
 
 @dataclass
 class Live:
     url: str
     app: object
+    token: str
 
 
 @pytest.fixture(scope="module")
@@ -39,24 +41,30 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
     import uvicorn
 
     from server.app import ServerSettings, create_app
-    from server.jobs.service import JobsConfig, JobService
+    from server.auth import UserStore
     from server.jobs.ray_head import free_port
+    from server.jobs.service import JobsConfig, JobService
     from server.runtime import RuntimeConfig
 
     data = tmp_path_factory.mktemp("jobs-e2e")
+    token = UserStore(data / "users.json").add("op-e2e", "operator")
     root = write_tiny_dataset(data / "datasets" / DATASET, episodes=4, frames=14)
     index_dataset(data, root)
     app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=data)))
-    app.state.jobs = JobService(app.state.jobs.index_url, data, JobsConfig(poll_period_s=0.2), kinds=test_kinds())
+    app.state.jobs = JobService(
+        app.state.jobs.index_url, data, JobsConfig(poll_period_s=0.2), kinds=test_kinds()
+    )
     port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="off"))
+    server = uvicorn.Server(
+        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="off")
+    )
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     deadline = time.monotonic() + 30
     while not server.started:
         assert time.monotonic() < deadline, "server did not start"
         time.sleep(0.1)
-    yield Live(f"http://127.0.0.1:{port}", app)
+    yield Live(f"http://127.0.0.1:{port}", app, token)
     server.should_exit = True
     thread.join(15)
     app.state.jobs.close()
@@ -69,7 +77,7 @@ def page(live: Live):  # type: ignore[no-untyped-def]
         pg = browser.new_page(viewport={"width": 1400, "height": 1000})
         errors: list[str] = []
         pg.on("pageerror", lambda e: errors.append(str(e)))
-        pg.goto(f"{live.url}/jobs")
+        pg.goto(f"{live.url}/jobs?token={live.token}")  # the page keeps it, as the other pages do
         pg.wait_for_selector("#work:not([hidden])")
         yield pg
         assert not errors, errors
@@ -90,7 +98,9 @@ def test_launch_an_export_and_watch_it_finish(page, live: Live) -> None:  # type
     page.fill("#steps", "0")
     page.click("#launch")
     page.wait_for_function("() => document.getElementById('launch-error').textContent !== ''")
-    assert "params.steps" in page.locator("#launch-error").inner_text(), page.locator("#launch-error").inner_text()
+    assert "params.steps" in page.locator("#launch-error").inner_text(), page.locator(
+        "#launch-error"
+    ).inner_text()
     assert page.locator("#jobs-table tbody tr").count() == 0  # nothing was stored
 
     page.select_option("#kind", "export")
@@ -114,8 +124,9 @@ def test_a_running_job_draws_its_loss_curve_and_is_cancelled(page, live: Live) -
     page.click("#launch")
     job_id = _newest_job_id(page)
     page.wait_for_selector(f'#jobs-table tr[data-job-id="{job_id}"][data-state="running"]', timeout=60_000)
-    page.wait_for_function("() => Number(document.getElementById('loss-plot').dataset.points) >= 5",
-                           timeout=60_000)  # live points over server-sent events
+    page.wait_for_function(
+        "() => Number(document.getElementById('loss-plot').dataset.points) >= 5", timeout=60_000
+    )  # live points over server-sent events
     eta = _row(page, job_id).locator(".eta").inner_text()
     assert eta.endswith(("s", "min", "h")), eta
     page.wait_for_function("() => document.getElementById('log').textContent.includes('pace: steps 1..3000')")

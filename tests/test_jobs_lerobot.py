@@ -14,10 +14,17 @@ from jobs_helpers import DATASET
 from test_jobs_api import make_station, template  # noqa: F401 (template: a fixture)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "lerobot_compat"))
-from venv_helper import venv_python  # noqa: E402
+from venv_helper import venv_python
 
-NO_NETWORK = ("Network is unreachable", "Temporary failure in name resolution", "No matching distribution",
-              "Could not find a version", "Connection refused", "Max retries exceeded", "timed out")
+NO_NETWORK = (
+    "Network is unreachable",
+    "Temporary failure in name resolution",
+    "No matching distribution",
+    "Could not find a version",
+    "Connection refused",
+    "Max retries exceeded",
+    "timed out",
+)
 
 
 @pytest.fixture(scope="module")
@@ -30,12 +37,25 @@ def lerobot_python() -> Path:
         raise
 
 
-def test_lerobot_train_job_trains_act_on_a_tactile_free_export(tmp_path: Path, template: Path,  # noqa: F811
-                                                               lerobot_python: Path) -> None:
+def test_lerobot_train_job_trains_act_on_a_tactile_free_export(
+    tmp_path: Path,
+    template: Path,  # noqa: F811
+    lerobot_python: Path,
+) -> None:
     st = make_station(tmp_path, template, lerobot_python=str(lerobot_python))
     try:
-        job = st.submit("lerobot-train", {"dataset": DATASET, "variant": "reflex", "steps": 3, "batch": 2,
-                                          "chunk_size": 5, "log_freq": 1, "device": "cpu"})
+        job = st.submit(
+            "lerobot-train",
+            {
+                "dataset": DATASET,
+                "variant": "reflex",
+                "steps": 3,
+                "batch": 2,
+                "chunk_size": 5,
+                "log_freq": 1,
+                "device": "cpu",
+            },
+        )
         done = st.wait_state(job["id"], "succeeded", "failed", timeout_s=900)
         log = st.client.get(f"/api/jobs/{job['id']}/log", headers=st.auth("op")).json()["text"]
         assert done["state"] == "succeeded", (done, log[-3000:])
@@ -57,8 +77,11 @@ def test_lerobot_train_job_trains_act_on_a_tactile_free_export(tmp_path: Path, t
         st.service.close()
 
 
-def test_the_tactile_images_variant_keeps_the_tactile_videos(tmp_path: Path, template: Path,  # noqa: F811
-                                                            lerobot_python: Path) -> None:
+def test_the_tactile_images_variant_keeps_the_tactile_videos(
+    tmp_path: Path,
+    template: Path,  # noqa: F811
+    lerobot_python: Path,
+) -> None:
     """Only the export: the command is what lerobot would get (training is the test above)."""
     from server.jobs.builtin import LEROBOT_TRAIN
 
@@ -68,7 +91,9 @@ def test_the_tactile_images_variant_keeps_the_tactile_videos(tmp_path: Path, tem
         LEROBOT_TRAIN.check(params, st.service.context(0))
         argv = LEROBOT_TRAIN.command(params, st.service.context(7))
         assert "--drop-video" not in argv
-        lean = LEROBOT_TRAIN.command(LEROBOT_TRAIN.parse({"dataset": DATASET, "steps": 1}), st.service.context(8))
+        lean = LEROBOT_TRAIN.command(
+            LEROBOT_TRAIN.parse({"dataset": DATASET, "steps": 1}), st.service.context(8)
+        )
         dropped = [lean[i + 1] for i, a in enumerate(lean) if a == "--drop-video"]
         assert dropped == ["observation.images.tactile_left", "observation.images.tactile_right"]
     finally:

@@ -13,11 +13,12 @@ from pathlib import Path
 
 import pytest
 from jobs_helpers import DATASET, wait_for
-from test_jobs_api import Station, _alive, make_station, template  # noqa: F401 (template: a fixture)
+from test_jobs_api import Station, _alive, make_station
+from test_jobs_api import template as template  # a fixture
 
 pytest.importorskip("ray.job_submission")
 
-from server.jobs.ray_head import LocalRayHead  # noqa: E402
+from server.jobs.ray_head import LocalRayHead
 
 
 @pytest.fixture(scope="module")
@@ -28,8 +29,9 @@ def head() -> Iterator[LocalRayHead]:
 
 
 def _station(tmp_path: Path, template: Path, head: LocalRayHead) -> Station:
-    return make_station(tmp_path, template, backend="ray", ray_address=head.address,
-                        ray_token_file=head.temp_dir / "token")
+    return make_station(
+        tmp_path, template, backend="ray", ray_address=head.address, ray_token_file=head.temp_dir / "token"
+    )
 
 
 @pytest.fixture
@@ -43,7 +45,7 @@ def test_export_runs_on_the_cluster(station: Station) -> None:
     job = station.submit("export", {"dataset": DATASET, "drop_tactile_video": True})
     assert job["backend"] == "ray"
     done = station.wait_state(job["id"], "succeeded", "failed", timeout_s=240)
-    assert done["state"] == "succeeded", (done, station.client.get(f"/api/jobs/{job['id']}/log").json())
+    assert done["state"] == "succeeded", (done, station.service.log_tail(job["id"]))
     assert done["progress"]["step"] == 24 and done["artifacts"][0]["frames"] == 24
     stored = station.service.get(job["id"])
     assert stored["result"]["returncode"] == 0
@@ -73,7 +75,9 @@ def test_a_failing_ray_job_fails_with_its_exit_code(station: Station) -> None:
     assert done["state"] == "failed" and "failing at step 2" in done["error"], done
 
 
-def test_a_restarted_server_watches_its_ray_job_again(tmp_path: Path, template: Path, head: LocalRayHead) -> None:
+def test_a_restarted_server_watches_its_ray_job_again(
+    tmp_path: Path, template: Path, head: LocalRayHead
+) -> None:
     first = _station(tmp_path, template, head)
     job = first.submit("pace", {"steps": 100, "period_s": 0.05})
     wait_for(lambda: (first.job(job["id"])["progress"] or {}).get("step", 0) >= 2, 240, what="progress")

@@ -17,9 +17,21 @@ from test_jobs_api import Station, make_station
 
 pytest.importorskip("policy.train")
 
-TINY = ["image_height=32", "image_width=32", "chunk_size=5", "backbone_width=4", "dim_model=16", "n_heads=2",
-        "dim_feedforward=32", "n_encoder_layers=1", "n_decoder_layers=1", "n_vae_encoder_layers=1",
-        "latent_dim=4", "val_fraction=0.25", "threads=1"]
+TINY = [
+    "image_height=32",
+    "image_width=32",
+    "chunk_size=5",
+    "backbone_width=4",
+    "dim_model=16",
+    "n_heads=2",
+    "dim_feedforward=32",
+    "n_encoder_layers=1",
+    "n_decoder_layers=1",
+    "n_vae_encoder_layers=1",
+    "latent_dim=4",
+    "val_fraction=0.25",
+    "threads=1",
+]
 POOL = "train-pool"
 
 
@@ -41,8 +53,15 @@ def station(tmp_path: Path, pool: Path) -> Iterator[Station]:
 
 
 def _params(**kw) -> dict:
-    return {"dataset": POOL, "steps": 10, "val_every": 5, "ckpt_every": 5, "device": "cpu",
-            "overrides": TINY, **kw}
+    return {
+        "dataset": POOL,
+        "steps": 10,
+        "val_every": 5,
+        "ckpt_every": 5,
+        "device": "cpu",
+        "overrides": TINY,
+        **kw,
+    }
 
 
 def test_a_two_seed_training_job_with_the_dynamics_loss(station: Station) -> None:
@@ -59,10 +78,14 @@ def test_a_two_seed_training_job_with_the_dynamics_loss(station: Station) -> Non
     ckpts = sorted((a["seed"], a["step"]) for a in done["artifacts"] if a["kind"] == "checkpoint")
     assert ckpts == [(3, 5), (3, 10), (4, 5), (4, 10)]
     assert sorted(a["seed"] for a in done["artifacts"] if a["kind"] == "summary") == [3, 4]
-    points = station.client.get(f"/api/jobs/{job['id']}/progress", headers=station.auth("op")).json()["points"]
+    points = station.client.get(f"/api/jobs/{job['id']}/progress", headers=station.auth("op")).json()[
+        "points"
+    ]
     assert {p["seed"] for p in points} == {3, 4} and all("loss" in p for p in points)
     weights = next(a for a in done["artifacts"] if a["kind"] == "checkpoint")["run_path"]
-    r = station.client.get(f"/api/jobs/{job['id']}/files/{weights}/model.safetensors", headers=station.auth("op"))
+    r = station.client.get(
+        f"/api/jobs/{job['id']}/files/{weights}/model.safetensors", headers=station.auth("op")
+    )
     assert r.status_code == 200 and len(r.content) > 1000
 
 

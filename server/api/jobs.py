@@ -46,7 +46,9 @@ Service = Annotated[JobService, Depends(job_service)]
 class SubmitBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
     kind: str = Field(min_length=1, max_length=16, description="train, lerobot-train, export, ...")
-    params: dict[str, Any] = Field(default_factory=dict, description="the kind's parameters (GET /api/jobs/kinds)")
+    params: dict[str, Any] = Field(
+        default_factory=dict, description="the kind's parameters (GET /api/jobs/kinds)"
+    )
     backend: Literal["local", "ray"] | None = Field(None, description="default: the server's --jobs-backend")
 
 
@@ -67,10 +69,14 @@ def sources(who: Staff, service: Service) -> dict[str, Any]:
 
 
 @router.get("")
-def list_jobs(who: Staff, service: Service, state: STATES | None = None,
-              kind: Annotated[str | None, Query(max_length=16)] = None,
-              limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-              offset: Annotated[int, Query(ge=0)] = 0) -> dict[str, Any]:
+def list_jobs(
+    who: Staff,
+    service: Service,
+    state: STATES | None = None,
+    kind: Annotated[str | None, Query(max_length=16)] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> dict[str, Any]:
     """Jobs, newest first."""
     return service.list(state=state, kind=kind, limit=limit, offset=offset)
 
@@ -113,8 +119,12 @@ def resume(job_id: JobId, who: Staff, service: Service) -> dict[str, Any]:
 
 
 @router.get("/{job_id}/log")
-def job_log(job_id: JobId, who: Staff, service: Service,
-            tail_bytes: Annotated[int, Query(ge=1, le=4_000_000)] = 64_000) -> dict[str, Any]:
+def job_log(
+    job_id: JobId,
+    who: Staff,
+    service: Service,
+    tail_bytes: Annotated[int, Query(ge=1, le=4_000_000)] = 64_000,
+) -> dict[str, Any]:
     """The end of the job's log (stdout and stderr of every attempt)."""
     try:
         text, size = service.log_tail(job_id, tail_bytes)
@@ -124,8 +134,9 @@ def job_log(job_id: JobId, who: Staff, service: Service,
 
 
 @router.get("/{job_id}/progress")
-def job_progress(job_id: JobId, who: Staff, service: Service,
-                 limit: Annotated[int, Query(ge=10, le=100_000)] = 5000) -> dict[str, Any]:
+def job_progress(
+    job_id: JobId, who: Staff, service: Service, limit: Annotated[int, Query(ge=10, le=100_000)] = 5000
+) -> dict[str, Any]:
     """Every progress record so far (thinned to ``limit``): the loss curve."""
     try:
         return {"job_id": job_id, "points": service.progress_points(job_id, limit)}
@@ -163,8 +174,11 @@ async def job_events(job_id: JobId, who: Staff, service: Service, request: Reque
                 version = service.version
                 view = await run_in_threadpool(service.get, job_id)
 
-    return StreamingResponse(stream(), media_type="text/event-stream",
-                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+    return StreamingResponse(
+        stream(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )
 
 
 @router.get("/{job_id}/files/{path:path}")

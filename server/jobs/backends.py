@@ -73,6 +73,7 @@ class Backend(Protocol):
         """After a server restart: True if the run goes on and can be watched again (else it is
         ended here, and the job becomes interrupted)."""
         ...
+
     def close(self) -> None: ...
 
 
@@ -129,12 +130,21 @@ class LocalBackend:
             log_file.write(f"--- attempt {launch.attempt}: {' '.join(launch.argv)}\n".encode())
             log_file.flush()
             proc = subprocess.Popen(
-                launch.argv, cwd=launch.run_dir, env=child_env(launch.env), stdin=subprocess.DEVNULL,
-                stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True, close_fds=True)
+                launch.argv,
+                cwd=launch.run_dir,
+                env=child_env(launch.env),
+                stdin=subprocess.DEVNULL,
+                stdout=log_file,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+                close_fds=True,
+            )
         # Lower the priority at once (the interpreter is still starting; everything it forks later
         # inherits it). Not preexec_fn: that is unsafe in a threaded server.
         with contextlib.suppress(OSError):
-            os.setpriority(os.PRIO_PROCESS, proc.pid, min(19, os.getpriority(os.PRIO_PROCESS, 0) + self.niceness))
+            os.setpriority(
+                os.PRIO_PROCESS, proc.pid, min(19, os.getpriority(os.PRIO_PROCESS, 0) + self.niceness)
+            )
         handle = f"{proc.pid}:{_start_ticks(proc.pid) or '?'}"
         with self._lock:
             self._children[handle] = _Child(proc, proc.pid)
@@ -216,8 +226,9 @@ class RayBackend:
 
     name = "ray"
 
-    def __init__(self, address: str, *, token: str | None = None, entrypoint_num_cpus: float | None = None
-                 ) -> None:
+    def __init__(
+        self, address: str, *, token: str | None = None, entrypoint_num_cpus: float | None = None
+    ) -> None:
         from ray.job_submission import JobSubmissionClient
 
         self.address = address
@@ -239,10 +250,13 @@ class RayBackend:
         cpus = self.entrypoint_num_cpus if self.entrypoint_num_cpus is not None else launch.num_cpus
         if cpus:
             kwargs["entrypoint_num_cpus"] = cpus
-        return self.client.submit_job(entrypoint=entrypoint, submission_id=submission_id,
-                                      runtime_env={"env_vars": env}, metadata={
-                                          "reflex_job_id": str(launch.job_id), "attempt": str(launch.attempt)},
-                                      **kwargs)
+        return self.client.submit_job(
+            entrypoint=entrypoint,
+            submission_id=submission_id,
+            runtime_env={"env_vars": env},
+            metadata={"reflex_job_id": str(launch.job_id), "attempt": str(launch.attempt)},
+            **kwargs,
+        )
 
     def poll(self, handle: str, launch: Launch | None = None) -> RunState:
         from ray.job_submission import JobStatus

@@ -22,10 +22,15 @@ from server.jobs.kinds import Artifact, JobContext, JobKind, ParamError
 from server.jobs.sources import resolve_source
 
 Variant = Literal["reflex", "screened-manual", "reflex+dyn", "tactile-images"]
-VARIANT_INPUTS: dict[str, str] = {"reflex": "rgb", "screened-manual": "rgb", "reflex+dyn": "rgb",
-                                  "tactile-images": "rgb+tactile"}
-DatasetName = Annotated[str | None, Field(min_length=1, max_length=4096,
-                                          description="dataset name in the index, or its path")]
+VARIANT_INPUTS: dict[str, str] = {
+    "reflex": "rgb",
+    "screened-manual": "rgb",
+    "reflex+dyn": "rgb",
+    "tactile-images": "rgb+tactile",
+}
+DatasetName = Annotated[
+    str | None, Field(min_length=1, max_length=4096, description="dataset name in the index, or its path")
+]
 SelectionId = Annotated[int | None, Field(ge=1, le=2**63 - 1, description="a screened selection's id")]
 OutputName = Annotated[str | None, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")]
 Steps = Annotated[int, Field(ge=1, le=100_000_000)]
@@ -61,7 +66,9 @@ class ExportParams:
 
     dataset: DatasetName = None
     selection_id: SelectionId = None
-    episodes: Annotated[list[Annotated[int, Field(ge=0)]] | None, Field(min_length=1, max_length=100_000)] = None
+    episodes: Annotated[list[Annotated[int, Field(ge=0)]] | None, Field(min_length=1, max_length=100_000)] = (
+        None
+    )
     output_name: OutputName = None
     drop_tactile_video: bool = False
 
@@ -81,12 +88,28 @@ def _check_export(params: ExportParams, ctx: JobContext) -> None:
 def _export_command(params: ExportParams, ctx: JobContext) -> list[str]:
     source = resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id, params.episodes)
     drop = _present(source.root, _tactile_video_keys()) if params.drop_tactile_video else []
-    rule = {"job_id": ctx.job_id, "source_dataset": source.name, "selection_id": source.selection_id,
-            "dropped_video_keys": drop}
-    argv = _cli(ctx, "export-dataset", "--source", str(source.root),
-                "--episodes", ",".join(map(str, source.episode_indices)), "--out", str(_export_dest(params, ctx)),
-                "--progress", str(ctx.run_dir / PROGRESS), "--rule-json", json.dumps(rule),
-                "--db", ctx.index_url)
+    rule = {
+        "job_id": ctx.job_id,
+        "source_dataset": source.name,
+        "selection_id": source.selection_id,
+        "dropped_video_keys": drop,
+    }
+    argv = _cli(
+        ctx,
+        "export-dataset",
+        "--source",
+        str(source.root),
+        "--episodes",
+        ",".join(map(str, source.episode_indices)),
+        "--out",
+        str(_export_dest(params, ctx)),
+        "--progress",
+        str(ctx.run_dir / PROGRESS),
+        "--rule-json",
+        json.dumps(rule),
+        "--db",
+        ctx.index_url,
+    )
     for key in drop:
         argv += ["--drop-video", key]
     return argv
@@ -97,16 +120,28 @@ def _export_artifacts(params: ExportParams, run_dir: Path) -> list[Artifact]:
     record = run_dir / "export.json"
     if record.is_file():
         info = json.loads(record.read_text())
-        out.append(Artifact("dataset", Path(info["root"]), Path(info["root"]).name,
-                            {"episodes": info.get("episodes"), "frames": info.get("frames")}))
+        out.append(
+            Artifact(
+                "dataset",
+                Path(info["root"]),
+                Path(info["root"]).name,
+                {"episodes": info.get("episodes"), "frames": info.get("frames")},
+            )
+        )
     return out
 
 
 EXPORT = JobKind(
-    name="export", params_type=ExportParams, command=_export_command, check=_check_export,
-    progress_files=lambda p, run: [run / PROGRESS], total_steps=lambda p: 0,
-    artifacts=_export_artifacts, resumable=False,
-    description="export a dataset or a screened selection as a new LeRobot v3.0 dataset (progress: frames)")
+    name="export",
+    params_type=ExportParams,
+    command=_export_command,
+    check=_check_export,
+    progress_files=lambda p, run: [run / PROGRESS],
+    total_steps=lambda p: 0,
+    artifacts=_export_artifacts,
+    resumable=False,
+    description="export a dataset or a screened selection as a new LeRobot v3.0 dataset (progress: frames)",
+)
 
 
 # -------------------------------------------------------------------------------------------- train
@@ -150,7 +185,14 @@ def _train_command(params: TrainParams, ctx: JobContext) -> list[str]:
     argv = _cli(ctx, "train", "--dataset", str(source.root))
     if params.selection_id is not None:
         argv += ["--selection", str(params.selection_id)]
-    argv += ["--preset", params.preset, "--inputs", VARIANT_INPUTS[params.variant], "--steps", str(params.steps)]
+    argv += [
+        "--preset",
+        params.preset,
+        "--inputs",
+        VARIANT_INPUTS[params.variant],
+        "--steps",
+        str(params.steps),
+    ]
     if params.variant == "reflex+dyn":
         argv += ["--dyn-loss", repr(params.dyn_loss_weight)]
     if params.batch is not None:
@@ -159,8 +201,16 @@ def _train_command(params: TrainParams, ctx: JobContext) -> list[str]:
         argv += ["--seed", str(params.seeds[0])]
     else:
         argv += ["--seeds", ",".join(map(str, params.seeds))]
-    argv += ["--out", str(ctx.run_dir / "train"), "--device", params.device,
-             "--data-dir", str(ctx.data_dir), "--db", ctx.index_url]
+    argv += [
+        "--out",
+        str(ctx.run_dir / "train"),
+        "--device",
+        params.device,
+        "--data-dir",
+        str(ctx.data_dir),
+        "--db",
+        ctx.index_url,
+    ]
     if params.val_every is not None:
         argv += ["--val-every", str(params.val_every)]
     if params.ckpt_every is not None:
@@ -179,18 +229,30 @@ def _train_artifacts(params: TrainParams, run_dir: Path) -> list[Artifact]:
         if ckpts.is_dir():
             for ckpt in sorted(p for p in ckpts.iterdir() if p.is_dir() and p.name.startswith("step-")):
                 if (ckpt / "model.safetensors").is_file():
-                    out.append(Artifact("checkpoint", ckpt, f"seed {seed} {ckpt.name}",
-                                        {"seed": seed, "step": int(ckpt.name[5:])}))
+                    out.append(
+                        Artifact(
+                            "checkpoint",
+                            ckpt,
+                            f"seed {seed} {ckpt.name}",
+                            {"seed": seed, "step": int(ckpt.name[5:])},
+                        )
+                    )
         if (run / "summary.json").is_file():
             out.append(Artifact("summary", run / "summary.json", f"seed {seed} summary", {"seed": seed}))
     return out
 
 
 TRAIN = JobKind(
-    name="train", params_type=TrainParams, command=_train_command, check=_check_train,
+    name="train",
+    params_type=TrainParams,
+    command=_train_command,
+    check=_check_train,
     progress_files=lambda p, run: [r / PROGRESS for r in _train_runs(p, run)],
-    total_steps=lambda p: p.steps * len(p.seeds), artifacts=_train_artifacts, resumable=True,
-    description="ACT with the gripper dynamics loss (reflex-station train); one run per seed")
+    total_steps=lambda p: p.steps * len(p.seeds),
+    artifacts=_train_artifacts,
+    resumable=True,
+    description="ACT with the gripper dynamics loss (reflex-station train); one run per seed",
+)
 
 
 # ------------------------------------------------------------------------------------ lerobot-train
@@ -221,19 +283,26 @@ class LerobotTrainParams:
 
 def _check_lerobot(params: LerobotTrainParams, ctx: JobContext) -> None:
     if params.variant == "reflex+dyn":
-        raise ParamError(("variant",), "lerobot's policies have no gripper dynamics loss; train the "
-                                       "reflex+dyn variant with the 'train' kind")
+        raise ParamError(
+            ("variant",),
+            "lerobot's policies have no gripper dynamics loss; train the "
+            "reflex+dyn variant with the 'train' kind",
+        )
     if params.variant == "screened-manual" and params.selection_id is None:
         raise ParamError(("selection_id",), "the screened-manual variant trains on a screened selection")
     if not ctx.lerobot_python or not Path(ctx.lerobot_python).is_file():
-        raise ParamError(("kind",), "no lerobot Python environment is configured: start the server with "
-                                    "--lerobot-python PATH (tests/lerobot_compat/build_venv.sh builds one)")
+        raise ParamError(
+            ("kind",),
+            "no lerobot Python environment is configured: start the server with "
+            "--lerobot-python PATH (tests/lerobot_compat/build_venv.sh builds one)",
+        )
     if params.policy == "act" and params.chunk_size > 1000:
         raise ParamError(("chunk_size",), "too large")
     source = resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id)
     if params.variant == "tactile-images" and len(_present(source.root, _tactile_video_keys())) < 2:
-        raise ParamError(("variant",), f"{source.name} has no tactile videos to train the tactile-images "
-                                       "variant on")
+        raise ParamError(
+            ("variant",), f"{source.name} has no tactile videos to train the tactile-images variant on"
+        )
 
 
 def _lerobot_command(params: LerobotTrainParams, ctx: JobContext) -> list[str]:
@@ -242,23 +311,49 @@ def _lerobot_command(params: LerobotTrainParams, ctx: JobContext) -> list[str]:
     assert ctx.lerobot_python is not None
     run = ctx.run_dir
     lerobot_args = [
-        "--dataset.repo_id=local/reflex_station_job", f"--dataset.root={run / 'dataset'}",
-        "--dataset.video_backend=pyav", f"--policy.type={params.policy}", "--policy.push_to_hub=false",
-        f"--steps={params.steps}", f"--batch_size={params.batch}", f"--seed={params.seed}",
-        "--num_workers=0", f"--log_freq={params.log_freq}", f"--save_freq={params.save_freq or params.steps}",
-        f"--output_dir={run / 'lerobot'}", f"--job_name=reflex_job_{ctx.job_id}", "--wandb.enable=false",
+        "--dataset.repo_id=local/reflex_station_job",
+        f"--dataset.root={run / 'dataset'}",
+        "--dataset.video_backend=pyav",
+        f"--policy.type={params.policy}",
+        "--policy.push_to_hub=false",
+        f"--steps={params.steps}",
+        f"--batch_size={params.batch}",
+        f"--seed={params.seed}",
+        "--num_workers=0",
+        f"--log_freq={params.log_freq}",
+        f"--save_freq={params.save_freq or params.steps}",
+        f"--output_dir={run / 'lerobot'}",
+        f"--job_name=reflex_job_{ctx.job_id}",
+        "--wandb.enable=false",
     ]
     if params.policy == "act":
-        lerobot_args += [f"--policy.chunk_size={params.chunk_size}", f"--policy.n_action_steps={params.chunk_size}"]
+        lerobot_args += [
+            f"--policy.chunk_size={params.chunk_size}",
+            f"--policy.n_action_steps={params.chunk_size}",
+        ]
         if not params.pretrained_backbone:
             lerobot_args.append("--policy.pretrained_backbone_weights=null")
     if params.device != "auto":
         lerobot_args.append(f"--policy.device={params.device}")
     lerobot_args += list(params.extra_args)
-    argv = _cli(ctx, "lerobot-train-job", "--source", str(source.root),
-                "--episodes", ",".join(map(str, source.episode_indices)), "--dataset-out", str(run / "dataset"),
-                "--lerobot-python", ctx.lerobot_python, "--output-dir", str(run / "lerobot"),
-                "--progress", str(run / PROGRESS), "--total-steps", str(params.steps))
+    argv = _cli(
+        ctx,
+        "lerobot-train-job",
+        "--source",
+        str(source.root),
+        "--episodes",
+        ",".join(map(str, source.episode_indices)),
+        "--dataset-out",
+        str(run / "dataset"),
+        "--lerobot-python",
+        ctx.lerobot_python,
+        "--output-dir",
+        str(run / "lerobot"),
+        "--progress",
+        str(run / PROGRESS),
+        "--total-steps",
+        str(params.steps),
+    )
     for key in drop:
         argv += ["--drop-video", key]
     if ctx.resume:
@@ -280,10 +375,16 @@ def _lerobot_artifacts(params: LerobotTrainParams, run_dir: Path) -> list[Artifa
 
 
 LEROBOT_TRAIN = JobKind(
-    name="lerobot-train", params_type=LerobotTrainParams, command=_lerobot_command, check=_check_lerobot,
-    progress_files=lambda p, run: [run / PROGRESS], total_steps=lambda p: p.steps,
-    artifacts=_lerobot_artifacts, resumable=True,
-    description="the real lerobot-train (ACT, or pi05 on a GPU box) in a configured lerobot environment")
+    name="lerobot-train",
+    params_type=LerobotTrainParams,
+    command=_lerobot_command,
+    check=_check_lerobot,
+    progress_files=lambda p, run: [run / PROGRESS],
+    total_steps=lambda p: p.steps,
+    artifacts=_lerobot_artifacts,
+    resumable=True,
+    description="the real lerobot-train (ACT, or pi05 on a GPU box) in a configured lerobot environment",
+)
 
 
 def default_kinds() -> list[JobKind]:

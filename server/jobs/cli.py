@@ -37,8 +37,13 @@ class ProgressWriter:
         wall_s = time.monotonic() - self.t0
         total = max(self.total_steps, step)
         eta_s = (total - step) * wall_s / step if step > 0 else None
-        record = {"step": int(step), "total_steps": int(total), **metrics, "eta_s": eta_s,
-                  "wall_s": round(wall_s, 3)}
+        record = {
+            "step": int(step),
+            "total_steps": int(total),
+            **metrics,
+            "eta_s": eta_s,
+            "wall_s": round(wall_s, 3),
+        }
         if self._fh is not None:
             self._fh.write(json.dumps(record) + "\n")
             self._fh.flush()
@@ -56,8 +61,14 @@ def _indices(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"not a comma-separated list of episode indices: {text!r}") from None
 
 
-def _export(source: Path, episodes: list[int], out: Path, drop: list[str], rule: dict[str, Any],
-            progress: ProgressWriter) -> dict[str, Any]:
+def _export(
+    source: Path,
+    episodes: list[int],
+    out: Path,
+    drop: list[str],
+    rule: dict[str, Any],
+    progress: ProgressWriter,
+) -> dict[str, Any]:
     from datetime import UTC, datetime
 
     from storage.curate import export_selection, read_selection_record
@@ -73,8 +84,15 @@ def _export(source: Path, episodes: list[int], out: Path, drop: list[str], rule:
             progress.write(frames, episodes=len(done))
             return {"root": str(out), "episodes": len(done), "frames": frames, "reused": True}
         raise ValueError(f"{out} exists and holds another export")
-    result = export_selection(source, episodes, out, rule, now=datetime.now(UTC), drop_video_keys=drop,
-                              on_progress=lambda done, total: _frames(progress, done, total))
+    result = export_selection(
+        source,
+        episodes,
+        out,
+        rule,
+        now=datetime.now(UTC),
+        drop_video_keys=drop,
+        on_progress=lambda done, total: _frames(progress, done, total),
+    )
     return {"root": str(result.root), "episodes": len(result.source_episode_indices), "frames": result.frames}
 
 
@@ -92,8 +110,9 @@ def _run_export(args: argparse.Namespace) -> int:
         return fail("export-dataset", f"--rule-json: {exc}")
     progress = ProgressWriter(Path(args.progress) if args.progress else None, 0)
     try:
-        info = _export(Path(args.source), args.episodes, Path(args.out).resolve(), args.drop_video or [],
-                       rule, progress)
+        info = _export(
+            Path(args.source), args.episodes, Path(args.out).resolve(), args.drop_video or [], rule, progress
+        )
     except (DatasetError, ValueError, OSError) as exc:
         return fail("export-dataset", str(exc))
     finally:
@@ -150,18 +169,28 @@ def _run_lerobot(args: argparse.Namespace) -> int:
     progress = ProgressWriter(Path(args.progress) if args.progress else None, args.total_steps)
     try:
         export_progress = ProgressWriter(None, 0)
-        info = _export(Path(args.source), args.episodes, dataset_out, args.drop_video or [],
-                       {"purpose": "lerobot-train", "dropped_video_keys": args.drop_video or []}, export_progress)
-        print(f"training data: {info['episodes']} episodes, {info['frames']} frames at {dataset_out} "
-              f"(dropped: {', '.join(args.drop_video or []) or 'nothing'})", flush=True)
+        info = _export(
+            Path(args.source),
+            args.episodes,
+            dataset_out,
+            args.drop_video or [],
+            {"purpose": "lerobot-train", "dropped_video_keys": args.drop_video or []},
+            export_progress,
+        )
+        print(
+            f"training data: {info['episodes']} episodes, {info['frames']} frames at {dataset_out} "
+            f"(dropped: {', '.join(args.drop_video or []) or 'nothing'})",
+            flush=True,
+        )
     except (DatasetError, ValueError, OSError) as exc:
         progress.close()
         return fail("lerobot-train-job", f"export failed: {exc}")
     argv = _lerobot_argv(args, lerobot_args)
     print("+ " + " ".join(argv), flush=True)
     # Same process group as this wrapper, so cancelling the job ends lerobot-train too.
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=lerobot_env(),
-                            text=True, bufsize=1)
+    proc = subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=lerobot_env(), text=True, bufsize=1
+    )
     signal.signal(signal.SIGTERM, lambda *_: proc.terminate())
     last_step = 0
     assert proc.stdout is not None
@@ -181,11 +210,15 @@ def _run_lerobot(args: argparse.Namespace) -> int:
 
 def register(subparsers: Any) -> None:
     exp = subparsers.add_parser(
-        "export-dataset", help="export episodes of a dataset as a new LeRobot v3.0 dataset (an export job)",
+        "export-dataset",
+        help="export episodes of a dataset as a new LeRobot v3.0 dataset (an export job)",
         description="Copy the given episodes of SOURCE into a new dataset at OUT (atomic: OUT appears "
-        "whole or not at all), optionally without some video streams, and index it.")
+        "whole or not at all), optionally without some video streams, and index it.",
+    )
     exp.add_argument("--source", required=True, help="source dataset root")
-    exp.add_argument("--episodes", required=True, type=_indices, help="comma-separated source episode indices")
+    exp.add_argument(
+        "--episodes", required=True, type=_indices, help="comma-separated source episode indices"
+    )
     exp.add_argument("--out", required=True, help="new dataset root (must not exist)")
     exp.add_argument("--drop-video", action="append", metavar="KEY", help="leave this video stream out")
     exp.add_argument("--rule-json", help="selection rule recorded in meta/curated_selection.json")
@@ -194,10 +227,12 @@ def register(subparsers: Any) -> None:
     exp.set_defaults(handler=_run_export)
 
     lt = subparsers.add_parser(
-        "lerobot-train-job", help="export training data and run the real lerobot-train on it (a job)",
+        "lerobot-train-job",
+        help="export training data and run the real lerobot-train on it (a job)",
         description="Export the episodes (without the dropped streams) to --dataset-out, then run "
         "lerobot-train from the lerobot environment's python with the arguments after '--', parsing "
-        "its log into --progress.")
+        "its log into --progress.",
+    )
     lt.add_argument("--source", required=True)
     lt.add_argument("--episodes", required=True, type=_indices)
     lt.add_argument("--dataset-out", required=True)

@@ -77,8 +77,14 @@ class Artifact:
             rel: str | None = str(self.path.resolve().relative_to(run_dir.resolve()))
         except ValueError:
             rel = None  # outside the run directory (an exported dataset under datasets/)
-        return {"kind": self.kind, "path": str(self.path), "run_path": rel, "label": self.label,
-                "is_dir": self.path.is_dir(), **dict(self.detail)}
+        return {
+            "kind": self.kind,
+            "path": str(self.path),
+            "run_path": rel,
+            "label": self.label,
+            "is_dir": self.path.is_dir(),
+            **dict(self.detail),
+        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,8 +111,9 @@ class JobKind:
         try:
             return self.adapter().validate_python(dict(raw))
         except ValidationError as exc:
-            raise ParamErrors([ParamError(tuple(e["loc"]), e["msg"], e["type"]) for e in exc.errors()]
-                              ) from None
+            raise ParamErrors(
+                [ParamError(tuple(e["loc"]), e["msg"], e["type"]) for e in exc.errors()]
+            ) from None
 
     def schema(self) -> dict[str, Any]:
         return self.adapter().json_schema()

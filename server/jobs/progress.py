@@ -96,8 +96,11 @@ def summarize(latest: list[dict[str, Any]], total_steps: int) -> dict[str, Any] 
     step = int(sum(int(r["step"]) for r in latest))
     total = max(int(total_steps), step, 1)
     newest = max(latest, key=lambda r: (_finite(r.get("wall_s")) or 0.0, int(r["step"])))
-    metrics = {k: _finite(v) for k, v in newest.items()
-               if k not in RESERVED and (v is None or _finite(v) is not None)}
+    metrics = {
+        k: _finite(v)
+        for k, v in newest.items()
+        if k not in RESERVED and (v is None or _finite(v) is not None)
+    }
     wall_s = sum(_finite(r.get("wall_s")) or 0.0 for r in latest)
     eta_s: float | None
     if step >= total:
@@ -108,8 +111,15 @@ def summarize(latest: list[dict[str, Any]], total_steps: int) -> dict[str, Any] 
         eta_s = (total - step) * wall_s / step  # the rate so far over every seed
     else:
         eta_s = None
-    return {"step": step, "total_steps": total, "fraction": round(step / total, 6), "eta_s": eta_s,
-            "wall_s": wall_s, "seed": newest.get("seed"), "metrics": metrics}
+    return {
+        "step": step,
+        "total_steps": total,
+        "fraction": round(step / total, 6),
+        "eta_s": eta_s,
+        "wall_s": wall_s,
+        "seed": newest.get("seed"),
+        "metrics": metrics,
+    }
 
 
 # lerobot 0.6.1 logs one line every --log_freq steps, e.g.
@@ -118,8 +128,16 @@ def summarize(latest: list[dict[str, Any]], total_steps: int) -> dict[str, Any] 
 _LEROBOT_STEP = re.compile(r"\bstep:(\S+)\s+smpl:")
 _FIELD = re.compile(r"\b([a-z_]+):(-?[0-9.]+(?:e[-+]?\d+)?[KMBT]?)(?=\s|$)")
 _SUFFIX = {"K": 1e3, "M": 1e6, "B": 1e9, "T": 1e12}
-_NAMES = {"loss": "loss", "grdn": "grad_norm", "lr": "lr", "updt_s": "update_s", "data_s": "data_s",
-          "epch": "epoch", "smpl": "samples", "ep": "episodes"}
+_NAMES = {
+    "loss": "loss",
+    "grdn": "grad_norm",
+    "lr": "lr",
+    "updt_s": "update_s",
+    "data_s": "data_s",
+    "epch": "epoch",
+    "smpl": "samples",
+    "ep": "episodes",
+}
 
 
 def _number(text: str) -> float:
@@ -140,7 +158,7 @@ def parse_lerobot_line(line: str) -> dict[str, Any] | None:
             continue
     if "step" not in values:
         return None
-    record: dict[str, Any] = {"step": int(round(values.pop("step")))}
+    record: dict[str, Any] = {"step": round(values.pop("step"))}
     for short, value in values.items():
         record[_NAMES.get(short, short)] = value
     return record

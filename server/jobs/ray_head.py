@@ -23,9 +23,17 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-PORT_FLAGS = ("port", "object-manager-port", "node-manager-port", "ray-client-server-port", "dashboard-port",
-              "dashboard-agent-listen-port", "dashboard-agent-grpc-port", "runtime-env-agent-port",
-              "metrics-export-port")
+PORT_FLAGS = (
+    "port",
+    "object-manager-port",
+    "node-manager-port",
+    "ray-client-server-port",
+    "dashboard-port",
+    "dashboard-agent-listen-port",
+    "dashboard-agent-grpc-port",
+    "runtime-env-agent-port",
+    "metrics-export-port",
+)
 
 
 def free_port() -> int:
@@ -59,8 +67,11 @@ class LocalRayHead:
     def env(self) -> dict[str, str]:
         """What a client (and the jobs it submits) needs: the token file and single-machine mode."""
         assert self.temp_dir is not None
-        return {"RAY_AUTH_TOKEN_PATH": str(self.temp_dir / "token"), "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
-                "RAY_USAGE_STATS_ENABLED": "0"}
+        return {
+            "RAY_AUTH_TOKEN_PATH": str(self.temp_dir / "token"),
+            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+            "RAY_USAGE_STATS_ENABLED": "0",
+        }
 
     def start(self) -> LocalRayHead:
         problem = ""
@@ -81,18 +92,34 @@ class LocalRayHead:
         os.chmod(self.temp_dir / "token", 0o600)
         ports = {flag: free_port() for flag in PORT_FLAGS}
         worker = free_port()
-        argv = ["ray", "start", "--head", "--block", "--node-ip-address=127.0.0.1", "--dashboard-host=127.0.0.1",
-                f"--num-cpus={self.num_cpus}", f"--object-store-memory={self.object_store_bytes}",
-                "--include-dashboard=true", "--disable-usage-stats", f"--temp-dir={self.temp_dir}",
-                f"--min-worker-port={worker}", f"--max-worker-port={worker + 50}",
-                *(f"--{flag}={port}" for flag, port in ports.items())]
+        argv = [
+            "ray",
+            "start",
+            "--head",
+            "--block",
+            "--node-ip-address=127.0.0.1",
+            "--dashboard-host=127.0.0.1",
+            f"--num-cpus={self.num_cpus}",
+            f"--object-store-memory={self.object_store_bytes}",
+            "--include-dashboard=true",
+            "--disable-usage-stats",
+            f"--temp-dir={self.temp_dir}",
+            f"--min-worker-port={worker}",
+            f"--max-worker-port={worker + 50}",
+            *(f"--{flag}={port}" for flag, port in ports.items()),
+        ]
         exe = shutil.which("ray")
         if exe is None:
             raise RuntimeError("the 'ray' command is not installed (pip install 'ray[default]')")
         argv[0] = exe
         log = (self.temp_dir / "head.log").open("wb")
-        self._proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                                      env=dict(os.environ, **self.env()))
+        self._proc = subprocess.Popen(
+            argv,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=dict(os.environ, **self.env()),
+        )
         self.address = f"http://127.0.0.1:{ports['dashboard-port']}"
         deadline = time.monotonic() + self.start_timeout_s
         while time.monotonic() < deadline:
@@ -106,19 +133,23 @@ class LocalRayHead:
     def _ready(self) -> bool:
         import urllib.request
 
-        request = urllib.request.Request(f"{self.address}/api/version",
-                                         headers={"Authorization": f"Bearer {self.token}"})
+        request = urllib.request.Request(
+            f"{self.address}/api/version", headers={"Authorization": f"Bearer {self.token}"}
+        )
         try:
-            with urllib.request.urlopen(request, timeout=3) as r:  # noqa: S310 (loopback URL we built)
+            with urllib.request.urlopen(request, timeout=3) as r:
                 if r.status != 200:
                     return False
         except OSError:
             return False
         # The dashboard answers before the job manager can take jobs: wait until it lists them.
         try:
-            with urllib.request.urlopen(urllib.request.Request(
-                    f"{self.address}/api/jobs/", headers={"Authorization": f"Bearer {self.token}"}),
-                    timeout=3) as r:  # noqa: S310
+            with urllib.request.urlopen(
+                urllib.request.Request(
+                    f"{self.address}/api/jobs/", headers={"Authorization": f"Bearer {self.token}"}
+                ),
+                timeout=3,
+            ) as r:
                 return r.status == 200
         except OSError:
             return False

@@ -38,8 +38,11 @@ ENDED = ("succeeded", "failed", "cancelled", "interrupted")
 
 def default_lerobot_python() -> str | None:
     """The lerobot 0.6.1 venv of ``tests/lerobot_compat/build_venv.sh`` when it is complete."""
-    venv = Path(os.environ.get("REFLEX_LEROBOT_VENV",
-                               Path.home() / ".cache" / "reflex-station" / "lerobot-0.6.1-py312"))
+    venv = Path(
+        os.environ.get(
+            "REFLEX_LEROBOT_VENV", Path.home() / ".cache" / "reflex-station" / "lerobot-0.6.1-py312"
+        )
+    )
     python = venv / "bin" / "python"
     return str(python) if (venv / ".reflex-station-complete").is_file() and python.exists() else None
 
@@ -63,8 +66,11 @@ class JobsConfig:
 
     def validate(self) -> JobsConfig:
         require(self.backend in ("local", "ray"), "jobs.backend", "must be 'local' or 'ray'")
-        require(self.backend != "ray" or bool(self.ray_address), "jobs.ray_address",
-                "the ray backend needs --ray-address (e.g. http://127.0.0.1:8265)")
+        require(
+            self.backend != "ray" or bool(self.ray_address),
+            "jobs.ray_address",
+            "the ray backend needs --ray-address (e.g. http://127.0.0.1:8265)",
+        )
         require(0 <= self.max_concurrent <= 256, "jobs.max_concurrent", "must be 0 (auto) .. 256")
         require(0 <= self.niceness <= 19, "jobs.niceness", "must be 0..19")
         require(0.05 <= self.poll_period_s <= 10, "jobs.poll_period_s", "must be 0.05..10 s")
@@ -106,8 +112,14 @@ def _iso(at: datetime | None) -> str | None:
 
 
 class JobService:
-    def __init__(self, index_url: str, data_dir: Path, config: JobsConfig | None = None,
-                 kinds: Iterable[JobKind] | None = None, clock: Callable[[], datetime] = _now) -> None:
+    def __init__(
+        self,
+        index_url: str,
+        data_dir: Path,
+        config: JobsConfig | None = None,
+        kinds: Iterable[JobKind] | None = None,
+        clock: Callable[[], datetime] = _now,
+    ) -> None:
         from server.jobs.builtin import default_kinds
 
         self.index_url = index_url
@@ -173,15 +185,20 @@ class JobService:
                     self._backends[name] = LocalBackend(self.config.niceness, self.config.cancel_grace_s)
                 elif name == "ray":
                     if not self.config.ray_address:
-                        raise JobRefused(409, "no Ray cluster configured: start the server with "
-                                              "--ray-address http://HOST:8265")
+                        raise JobRefused(
+                            409,
+                            "no Ray cluster configured: start the server with --ray-address http://HOST:8265",
+                        )
                     try:
                         self._backends[name] = RayBackend(self.config.ray_address, token=self._ray_token())
                     except ImportError:
-                        raise JobRefused(409, "the ray backend needs Ray: pip install 'ray[default]'") from None
+                        raise JobRefused(
+                            409, "the ray backend needs Ray: pip install 'ray[default]'"
+                        ) from None
                     except Exception as exc:
-                        raise JobRefused(409, f"cannot reach the Ray cluster at {self.config.ray_address}: "
-                                              f"{exc}") from None
+                        raise JobRefused(
+                            409, f"cannot reach the Ray cluster at {self.config.ray_address}: {exc}"
+                        ) from None
                 else:
                     raise JobRefused(422, f"unknown backend {name!r}")
             return self._backends[name]
@@ -198,23 +215,41 @@ class JobService:
     # ------------------------------------------------------------------------------------- requests
 
     def context(self, job_id: int, attempt: int = 1, resume: bool = False) -> JobContext:
-        return JobContext(job_id=job_id, attempt=attempt, run_dir=self.run_dir(job_id), data_dir=self.data_dir,
-                          index_url=self.index_url, python=self.config.python, resume=resume,
-                          lerobot_python=self.lerobot_python, index=self.index)
+        return JobContext(
+            job_id=job_id,
+            attempt=attempt,
+            run_dir=self.run_dir(job_id),
+            data_dir=self.data_dir,
+            index_url=self.index_url,
+            python=self.config.python,
+            resume=resume,
+            lerobot_python=self.lerobot_python,
+            index=self.index,
+        )
 
     def run_dir(self, job_id: int) -> Path:
         return self.jobs_dir / f"job-{job_id:06d}"
 
-    def submit(self, kind_name: str, raw_params: Mapping[str, Any] | None, launched_by: str,
-               backend: str | None = None) -> dict[str, Any]:
+    def submit(
+        self,
+        kind_name: str,
+        raw_params: Mapping[str, Any] | None,
+        launched_by: str,
+        backend: str | None = None,
+    ) -> dict[str, Any]:
         """Validate and queue a job (``ParamErrors`` naming the field when the parameters are bad)."""
         from storage.index.models import Job
         from storage.index.repo import create_job
 
         self.start()
         if kind_name not in self.kinds:
-            raise ParamErrors([ParamError((), f"unknown job kind {kind_name!r}; kinds: "
-                                              f"{', '.join(self.kinds.names())}", "enum")])
+            raise ParamErrors(
+                [
+                    ParamError(
+                        (), f"unknown job kind {kind_name!r}; kinds: {', '.join(self.kinds.names())}", "enum"
+                    )
+                ]
+            )
         kind = self.kinds.get(kind_name)
         params = kind.parse(raw_params or {})
         backend_name = backend or self.config.backend
@@ -227,8 +262,9 @@ class JobService:
         stored = params_json(params)
 
         def work(session: Any) -> int:
-            job = create_job(session, kind.name, stored, now=self.clock(), backend=backend_name,
-                             launched_by=launched_by)
+            job = create_job(
+                session, kind.name, stored, now=self.clock(), backend=backend_name, launched_by=launched_by
+            )
             job.run_dir = str(self.run_dir(job.id))
             return job.id
 
@@ -238,8 +274,9 @@ class JobService:
         with self.index.session() as session:
             return self._view(session.get(Job, job_id))
 
-    def list(self, *, state: str | None = None, kind: str | None = None, limit: int = 100,
-             offset: int = 0) -> dict[str, Any]:
+    def list(
+        self, *, state: str | None = None, kind: str | None = None, limit: int = 100, offset: int = 0
+    ) -> dict[str, Any]:
         from sqlalchemy import func, select
 
         from storage.index.models import Job
@@ -272,8 +309,11 @@ class JobService:
         job = self.get(job_id)
         if job["state"] == "queued" or job["state"] == "interrupted":
             try:
-                self.index.run(lambda s: transition_job(s, job_id, "cancelled", now=self.clock(),
-                                                        result={"cancelled_while": job["state"]}))
+                self.index.run(
+                    lambda s: transition_job(
+                        s, job_id, "cancelled", now=self.clock(), result={"cancelled_while": job["state"]}
+                    )
+                )
             except IndexRequestError:
                 pass  # it started meanwhile: cancel the running job below
             else:
@@ -286,8 +326,9 @@ class JobService:
         if act is None:
             state = self.get(job_id)["state"]
             if state in ENDED:
-                raise JobRefused(409, f"job {job_id} is {state}; only queued, running or interrupted jobs "
-                                      "can be cancelled")
+                raise JobRefused(
+                    409, f"job {job_id} is {state}; only queued, running or interrupted jobs can be cancelled"
+                )
             raise JobRefused(409, f"job {job_id} is {state} and not watched by this server")
         act.backend.cancel(act.handle)
         self._watch(act)
@@ -300,8 +341,11 @@ class JobService:
 
         job = self.get(job_id)
         if job["state"] not in ("interrupted", "failed", "cancelled"):
-            raise JobRefused(409, f"job {job_id} is {job['state']}; only an interrupted, failed or cancelled "
-                                  "job can be resumed")
+            raise JobRefused(
+                409,
+                f"job {job_id} is {job['state']}; only an interrupted, failed or cancelled "
+                "job can be resumed",
+            )
         if job["kind"] not in self.kinds:
             raise JobRefused(409, f"this server does not run {job['kind']!r} jobs")
         self.backend(job["backend"])
@@ -350,27 +394,50 @@ class JobService:
 
         with self.index.session() as session:
             datasets = session.execute(
-                select(Dataset, func.count(Episode.id)).outerjoin(
-                    Episode, (Episode.dataset_id == Dataset.id) & (Episode.status == "active"))
-                .group_by(Dataset.id).order_by(Dataset.id)).all()
-            selections = session.execute(select(CuratedSelection).order_by(CuratedSelection.id)).scalars().all()
+                select(Dataset, func.count(Episode.id))
+                .outerjoin(Episode, (Episode.dataset_id == Dataset.id) & (Episode.status == "active"))
+                .group_by(Dataset.id)
+                .order_by(Dataset.id)
+            ).all()
+            selections = (
+                session.execute(select(CuratedSelection).order_by(CuratedSelection.id)).scalars().all()
+            )
             return {
-                "datasets": [{"id": d.id, "name": d.name, "root": d.root_path, "episodes": int(n)}
-                             for d, n in datasets],
-                "selections": [{"id": s.id, "kind": s.kind, "episodes": len(s.selected_episode_ids),
-                                "output_root": s.output_root, "created_at": _iso(s.created_at)}
-                               for s in selections],
+                "datasets": [
+                    {"id": d.id, "name": d.name, "root": d.root_path, "episodes": int(n)} for d, n in datasets
+                ],
+                "selections": [
+                    {
+                        "id": s.id,
+                        "kind": s.kind,
+                        "episodes": len(s.selected_episode_ids),
+                        "output_root": s.output_root,
+                        "created_at": _iso(s.created_at),
+                    }
+                    for s in selections
+                ],
             }
 
     def kinds_json(self) -> list[dict[str, Any]]:
-        return [{"kind": k.name, "description": k.description, "resumable": k.resumable,
-                 "params_schema": k.schema()} for k in self.kinds]
+        return [
+            {
+                "kind": k.name,
+                "description": k.description,
+                "resumable": k.resumable,
+                "params_schema": k.schema(),
+            }
+            for k in self.kinds
+        ]
 
     def info(self) -> dict[str, Any]:
-        return {"default_backend": self.config.backend, "backends": ["local"] + (["ray"] if self.config.ray_address
-                                                                              else []),
-                "local_concurrency": self.config.local_limit(), "niceness": self.config.niceness,
-                "lerobot_python": self.lerobot_python, "kinds": self.kinds.names()}
+        return {
+            "default_backend": self.config.backend,
+            "backends": ["local"] + (["ray"] if self.config.ray_address else []),
+            "local_concurrency": self.config.local_limit(),
+            "niceness": self.config.niceness,
+            "lerobot_python": self.lerobot_python,
+            "kinds": self.kinds.names(),
+        }
 
     # ------------------------------------------------------------------------------ change signals
 
@@ -412,7 +479,9 @@ class JobService:
         from storage.index.models import Job
 
         with self.index.session() as session:
-            queued = session.execute(select(Job).where(Job.status == "queued").order_by(Job.id)).scalars().all()
+            queued = (
+                session.execute(select(Job).where(Job.status == "queued").order_by(Job.id)).scalars().all()
+            )
         for job in queued:
             if self._stop.is_set():
                 return
@@ -434,7 +503,9 @@ class JobService:
             ctx = self.context(job.id, job.attempt, resume=resume and kind.resumable)
             argv = kind.command(params, ctx)
         except (KeyError, ParamError, ParamErrors, JobRefused, ValueError, OSError) as exc:
-            reason = f"could not start: {exc}" if not isinstance(exc, KeyError) else f"unknown kind {job.kind!r}"
+            reason = (
+                f"could not start: {exc}" if not isinstance(exc, KeyError) else f"unknown kind {job.kind!r}"
+            )
             self._fail_queued(job.id, reason)
             return
         try:
@@ -459,8 +530,15 @@ class JobService:
             row.run_dir = str(ctx.run_dir)
 
         self.index.run(store)
-        act = _Active(job.id, kind, params, backend, handle, launch,
-                      ProgressTail(kind.progress_files(params, ctx.run_dir)))
+        act = _Active(
+            job.id,
+            kind,
+            params,
+            backend,
+            handle,
+            launch,
+            ProgressTail(kind.progress_files(params, ctx.run_dir)),
+        )
         with self._lock:
             self._active[job.id] = act
         self._bump()
@@ -493,7 +571,9 @@ class JobService:
         now = time.monotonic()
         if final or now - act.last_artifacts_check > 5.0:
             act.last_artifacts_check = now
-            artifacts = [a.to_json(act.launch.run_dir) for a in act.kind.artifacts(act.params, act.launch.run_dir)]
+            artifacts = [
+                a.to_json(act.launch.run_dir) for a in act.kind.artifacts(act.params, act.launch.run_dir)
+            ]
 
         def work(session: Any) -> None:
             row = session.get(Job, act.job_id)
@@ -528,10 +608,12 @@ class JobService:
             target = "succeeded"
         else:
             target = "failed"
-            error = f"{_last_error(act.launch.log_path) or state.message or 'failed'} (exit code {state.returncode})"
+            why = _last_error(act.launch.log_path) or state.message or "failed"
+            error = f"{why} (exit code {state.returncode})"
         try:
-            self.index.run(lambda s: transition_job(s, act.job_id, target, result=result, error=error,
-                                                    now=self.clock()))
+            self.index.run(
+                lambda s: transition_job(s, act.job_id, target, result=result, error=error, now=self.clock())
+            )
         except IndexRequestError:
             log.warning("job %s: could not record %s", act.job_id, target)
         self._bump()
@@ -553,8 +635,15 @@ class JobService:
                     params = kind.parse(job.params)
                     run_dir = Path(job.run_dir or self.run_dir(job.id))
                     launch = Launch(job.id, job.attempt, [], run_dir)
-                    act = _Active(job.id, kind, params, backend, job.external_id, launch,
-                                  ProgressTail(kind.progress_files(params, run_dir)))
+                    act = _Active(
+                        job.id,
+                        kind,
+                        params,
+                        backend,
+                        job.external_id,
+                        launch,
+                        ProgressTail(kind.progress_files(params, run_dir)),
+                    )
                     with self._lock:
                         self._active[job.id] = act
                     continue  # watched again; the next tick finishes it if the cluster says it ended
@@ -562,8 +651,11 @@ class JobService:
                     reason = f"the server stopped while it ran and its Ray cluster is unavailable: {exc}"
             elif job.backend == "local" and job.external_id:
                 self.backend("local").reattach(job.external_id)
-            self.index.run(lambda s, job_id=job.id, why=reason: transition_job(
-                s, job_id, "interrupted", now=self.clock(), result={"reason": why}))
+            self.index.run(
+                lambda s, job_id=job.id, why=reason: transition_job(
+                    s, job_id, "interrupted", now=self.clock(), result={"reason": why}
+                )
+            )
             log.warning("job %s was running when the server stopped: interrupted", job.id)
         self._bump()
 
@@ -572,11 +664,21 @@ class JobService:
     def _view(self, job: Any) -> dict[str, Any]:
         kind = self.kinds.get(job.kind) if job.kind in self.kinds else None
         return {
-            "id": job.id, "kind": job.kind, "state": job.status, "backend": job.backend,
-            "launched_by": job.launched_by, "params": job.params, "attempt": job.attempt,
-            "created_at": _iso(job.created_at), "started_at": _iso(job.started_at),
-            "finished_at": _iso(job.finished_at), "progress": job.progress, "artifacts": job.artifacts or [],
-            "result": job.result, "error": job.error, "run_dir": job.run_dir,
+            "id": job.id,
+            "kind": job.kind,
+            "state": job.status,
+            "backend": job.backend,
+            "launched_by": job.launched_by,
+            "params": job.params,
+            "attempt": job.attempt,
+            "created_at": _iso(job.created_at),
+            "started_at": _iso(job.started_at),
+            "finished_at": _iso(job.finished_at),
+            "progress": job.progress,
+            "artifacts": job.artifacts or [],
+            "result": job.result,
+            "error": job.error,
+            "run_dir": job.run_dir,
             "resumable": bool(kind and kind.resumable),
             "can_cancel": job.status in ("queued", "running", "interrupted"),
             "can_resume": job.status in ("interrupted", "failed", "cancelled") and kind is not None,

@@ -37,12 +37,18 @@ def _dataset_root(index: Any, data_dir: Path, dataset: str) -> tuple[Path, str]:
     for candidate in (Path(dataset), data_dir / "datasets" / dataset):
         if (candidate / "meta" / "info.json").is_file():
             return candidate.resolve(), candidate.resolve().name
-    raise ParamError(("dataset",), f"no dataset {dataset!r} in the index, under {data_dir / 'datasets'} "
-                                   "or at that path")
+    raise ParamError(
+        ("dataset",), f"no dataset {dataset!r} in the index, under {data_dir / 'datasets'} or at that path"
+    )
 
 
-def resolve_source(index: Any, data_dir: Path, dataset: str | None, selection_id: int | None,
-                   episodes: list[int] | None = None) -> Source:
+def resolve_source(
+    index: Any,
+    data_dir: Path,
+    dataset: str | None,
+    selection_id: int | None,
+    episodes: list[int] | None = None,
+) -> Source:
     from sqlalchemy import select
 
     from storage.errors import DatasetError
@@ -59,8 +65,11 @@ def resolve_source(index: Any, data_dir: Path, dataset: str | None, selection_id
             sel = session.get(CuratedSelection, selection_id)
             if sel is None:
                 raise ParamError(("selection_id",), f"no screened selection with id {selection_id}")
-            rows = session.execute(select(Episode, Dataset).join(Dataset, Dataset.id == Episode.dataset_id)
-                                   .where(Episode.id.in_(sel.selected_episode_ids))).all()
+            rows = session.execute(
+                select(Episode, Dataset)
+                .join(Dataset, Dataset.id == Episode.dataset_id)
+                .where(Episode.id.in_(sel.selected_episode_ids))
+            ).all()
         by_id = {ep.id: (ep, ds) for ep, ds in rows}
         missing = [i for i in sel.selected_episode_ids if i not in by_id]
         if missing or not by_id:

@@ -41,8 +41,19 @@ def main() -> int:
                 grandchild.kill()
                 return 1
             wall = time.monotonic() - t0
-            fh.write(json.dumps({"step": step, "total_steps": args.steps, "loss": 1.0 / step, "seed": 0,
-                                 "eta_s": (args.steps - step) * args.period_s, "wall_s": wall}) + "\n")
+            fh.write(
+                json.dumps(
+                    {
+                        "step": step,
+                        "total_steps": args.steps,
+                        "loss": 1.0 / step,
+                        "seed": 0,
+                        "eta_s": (args.steps - step) * args.period_s,
+                        "wall_s": wall,
+                    }
+                )
+                + "\n"
+            )
             fh.flush()
             tmp = ckpt.with_suffix(".tmp")
             tmp.write_text(json.dumps({"step": step}))

@@ -30,8 +30,10 @@ OLD_KINDS = ("train", "deploy", "collect")
 OLD_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 NEW_STATUSES = (*OLD_STATUSES, "interrupted")
 BACKENDS = ("local", "ray")
-KIND_NAME_CHECK = ("length(kind) BETWEEN 1 AND 16 AND lower(kind) = kind AND kind NOT LIKE '% %'"
-                   " AND substr(kind, 1, 1) BETWEEN 'a' AND 'z'")
+KIND_NAME_CHECK = (
+    "length(kind) BETWEEN 1 AND 16 AND lower(kind) = kind AND kind NOT LIKE '% %'"
+    " AND substr(kind, 1, 1) BETWEEN 'a' AND 'z'"
+)
 
 
 def _in(column: str, values: Sequence[str]) -> str:
@@ -69,7 +71,9 @@ def _columns(new: bool) -> list[sa.Column]:
 
 def _constraints(new: bool) -> list[sa.Constraint]:
     statuses = NEW_STATUSES if new else OLD_STATUSES
-    ended = ("succeeded", "failed", "cancelled", "interrupted") if new else ("succeeded", "failed", "cancelled")
+    ended = (
+        ("succeeded", "failed", "cancelled", "interrupted") if new else ("succeeded", "failed", "cancelled")
+    )
     # New: any kind the jobs service registers (its registry is the list), so adding a kind needs no
     # migration; the name's shape is checked here, the name itself by the service.
     kind_check = KIND_NAME_CHECK if new else _in("kind", OLD_KINDS)
@@ -77,8 +81,9 @@ def _constraints(new: bool) -> list[sa.Constraint]:
         sa.CheckConstraint(kind_check, name=op.f("ck_jobs_kind_valid")),
         sa.CheckConstraint(_in("status", statuses), name=op.f("ck_jobs_status_valid")),
         sa.CheckConstraint("status <> 'failed' OR error IS NOT NULL", name=op.f("ck_jobs_failed_has_error")),
-        sa.CheckConstraint(f"finished_at IS NULL OR {_in('status', ended)}",
-                           name=op.f("ck_jobs_finished_is_terminal")),
+        sa.CheckConstraint(
+            f"finished_at IS NULL OR {_in('status', ended)}", name=op.f("ck_jobs_finished_is_terminal")
+        ),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_jobs")),
     ]
     if new:
@@ -97,8 +102,10 @@ def _rebuild(new: bool) -> None:
     if not new:
         bad = [r["id"] for r in rows if r["kind"] not in OLD_KINDS or r["status"] not in OLD_STATUSES]
         if bad:
-            raise RuntimeError(f"cannot downgrade: jobs {bad} use a kind or state revision 0003 cannot hold; "
-                               "delete them first")
+            raise RuntimeError(
+                f"cannot downgrade: jobs {bad} use a kind or state revision 0003 cannot hold; "
+                "delete them first"
+            )
     op.drop_index(op.f("ix_jobs_status"), table_name="jobs")
     op.drop_table("jobs")
     op.create_table("jobs", *_columns(new), *_constraints(new))
