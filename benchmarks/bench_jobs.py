@@ -183,18 +183,23 @@ def main(argv: list[str] | None = None) -> int:
         bare = report_loop("without a job", *loop_window(args.seconds))
         kind, params = training_job(local, data)
         job = local.submit(kind, params, "bench")
-        _wait(lambda: local.get(job["id"])["state"] == "running", 120)
-        time.sleep(3.0)  # past the child's start-up (imports, dataset loading)
+        # Measure while it trains: after its first progress line (lerobot-train first exports and
+        # starts lerobot, about a minute here).
+        _wait(lambda: local.get(job["id"])["progress"] is not None or local.get(job["id"])["state"] != "running",
+              900, 0.5)
+        time.sleep(2.0)
         with_job = report_loop(f"with a {kind} job", *loop_window(args.seconds))
         state = local.get(job["id"])
         local.cancel(job["id"])
         local.close()
         print(f"{kind} job during the window: {state['state']}, progress {state['progress']}")
-        ratio = (with_job[0] / max(1, with_job[1])) / max(1e-9, bare[0] / max(1, bare[1]))
-        print(
-            f"late-tick ratio (loop/pacer) with the job / without: {ratio:.2f} "
-            "(1.0: the job adds no late ticks beyond what the platform imposes)"
-        )
+        if bare[1] and with_job[1]:
+            ratio = (with_job[0] / with_job[1]) / max(1e-9, bare[0] / bare[1])
+            print(f"late-tick ratio (loop/pacer) with the job / without: {ratio:.2f} "
+                  "(1.0: the job adds no late ticks beyond what the platform imposes)")
+        else:
+            print(f"the pacer had no late deadline in a window, so no ratio: loop late ticks {with_job[0]} with "
+                  f"the job vs {bare[0]} without, in windows of {args.seconds:g} s")
     return 0
 
 

@@ -496,3 +496,18 @@ def test_jobs_written_before_the_jobs_service_survive_the_upgrade(tmp_path: Path
         )
         assert job.finished_at == datetime(2026, 5, 1, 13, tzinfo=UTC)
         assert (job.backend, job.attempt, job.launched_by) == ("local", 1, "")
+
+
+def test_a_ray_job_waits_on_a_server_without_a_cluster(station: Station) -> None:
+    from storage.index.repo import create_job
+
+    job_id = station.service.index.run(
+        lambda s: create_job(s, "pace", {"steps": 1}, backend="ray", launched_by="other-server").id
+    )
+    station.service.start()
+    station.service.tick()
+    time.sleep(0.5)
+    job = station.job(job_id)
+    assert job["state"] == "queued" and job["backend"] == "ray"  # not failed: another server may run it
+    r = station.client.post(f"/api/jobs/{job_id}/cancel", headers=station.auth("op"))
+    assert r.status_code == 200 and r.json()["state"] == "cancelled"

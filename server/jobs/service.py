@@ -485,6 +485,8 @@ class JobService:
         for job in queued:
             if self._stop.is_set():
                 return
+            if job.backend == "ray" and not self.config.ray_address:
+                continue  # this server has no cluster: the job waits (another server, or a restart with one)
             if job.backend == "local":
                 with self._lock:
                     running = sum(1 for a in self._active.values() if a.backend.name == "local")
