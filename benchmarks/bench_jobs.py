@@ -185,8 +185,11 @@ def main(argv: list[str] | None = None) -> int:
         job = local.submit(kind, params, "bench")
         # Measure while it trains: after its first progress line (lerobot-train first exports and
         # starts lerobot, about a minute here).
-        _wait(lambda: local.get(job["id"])["progress"] is not None or local.get(job["id"])["state"] != "running",
-              900, 0.5)
+        def training() -> bool:
+            now = local.get(job["id"])
+            return now["progress"] is not None or now["state"] != "running"
+
+        _wait(training, 900, 0.5)
         time.sleep(2.0)
         with_job = report_loop(f"with a {kind} job", *loop_window(args.seconds))
         state = local.get(job["id"])
@@ -198,8 +201,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"late-tick ratio (loop/pacer) with the job / without: {ratio:.2f} "
                   "(1.0: the job adds no late ticks beyond what the platform imposes)")
         else:
-            print(f"the pacer had no late deadline in a window, so no ratio: loop late ticks {with_job[0]} with "
-                  f"the job vs {bare[0]} without, in windows of {args.seconds:g} s")
+            print(f"the pacer had no late deadline in a window, so no ratio: loop late ticks {with_job[0]} "
+                  f"with the job vs {bare[0]} without, in windows of {args.seconds:g} s")
     return 0
 
 
