@@ -187,10 +187,12 @@ def main(argv: list[str] | None = None) -> int:
         # starts lerobot, about a minute here).
         def training() -> bool:
             now = local.get(job["id"])
-            return now["progress"] is not None or now["state"] != "running"
+            return now["progress"] is not None or now["state"] not in ("queued", "running")
 
+        t_wait = time.monotonic()
         _wait(training, 900, 0.5)
         time.sleep(2.0)
+        print(f"{kind} job trains after {time.monotonic() - t_wait:.0f} s: {local.get(job['id'])['progress']}")
         with_job = report_loop(f"with a {kind} job", *loop_window(args.seconds))
         state = local.get(job["id"])
         local.cancel(job["id"])
