@@ -192,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
         t_wait = time.monotonic()
         _wait(training, 900, 0.5)
         time.sleep(2.0)
-        print(f"{kind} job trains after {time.monotonic() - t_wait:.0f} s: {local.get(job['id'])['progress']}")
+        progress = local.get(job['id'])['progress']
+        print(f"{kind} job trains after {time.monotonic() - t_wait:.0f} s: {progress}")
         with_job = report_loop(f"with a {kind} job", *loop_window(args.seconds))
         state = local.get(job["id"])
         local.cancel(job["id"])
