@@ -511,3 +511,15 @@ def test_a_ray_job_waits_on_a_server_without_a_cluster(station: Station) -> None
     assert job["state"] == "queued" and job["backend"] == "ray"  # not failed: another server may run it
     r = station.client.post(f"/api/jobs/{job_id}/cancel", headers=station.auth("op"))
     assert r.status_code == 200 and r.json()["state"] == "cancelled"
+
+
+def test_lerobot_log_lines_become_progress_records() -> None:
+    from server.jobs.progress import parse_lerobot_line
+
+    line = ("INFO 2026-12-17 15:28:01 ot_train.py:641 step:2 smpl:4 ep:0 epch:0.07 loss:80.789 grdn:1446.621 "
+            "lr:1.0e-05 updt_s:18.105 data_s:0.135")
+    assert parse_lerobot_line(line) == {"step": 2, "samples": 4.0, "episodes": 0.0, "epoch": 0.07,
+                                        "loss": 80.789, "grad_norm": 1446.621, "lr": 1e-05,
+                                        "update_s": 18.105, "data_s": 0.135}
+    assert parse_lerobot_line("INFO ... step:12K smpl:96K ep:1K epch:3.1 loss:0.5")["step"] == 12_000
+    assert parse_lerobot_line("INFO Creating dataset") is None

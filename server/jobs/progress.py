@@ -126,7 +126,7 @@ def summarize(latest: list[dict[str, Any]], total_steps: int) -> dict[str, Any] 
 # "INFO 2026-12-17 14:40:01 ot_train.py:361 step:2 smpl:4 ep:0 epch:0.18 loss:62.151 grdn:1012.2
 #  lr:1.0e-05 updt_s:2.043 data_s:0.411". Values may carry K/M/B suffixes (step:1K).
 _LEROBOT_STEP = re.compile(r"\bstep:(\S+)\s+smpl:")
-_FIELD = re.compile(r"\b([a-z_]+):(-?[0-9.]+(?:e[-+]?\d+)?[KMBT]?)(?=\s|$)")
+_FIELD = re.compile(r"(?<!\S)([a-z_]+):(-?[0-9.]+(?:e[-+]?\d+)?[KMBT]?)(?=\s|$)")
 _SUFFIX = {"K": 1e3, "M": 1e6, "B": 1e9, "T": 1e12}
 _NAMES = {
     "loss": "loss",
