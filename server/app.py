@@ -35,6 +35,7 @@ from server.auth import (
     SessionSigner,
     UserStore,
 )
+from server.jobs.service import JobsConfig
 from server.runtime import STREAM_NAMES, RuntimeConfig, RuntimeConflict, StationRuntime
 from server.security import GuardConfig, RequestGuard
 from server.streams import CameraStreams, StreamConfig
@@ -53,6 +54,7 @@ class ServerSettings:
     labeling: LabelingConfig = field(default_factory=LabelingConfig)
     viewer: ViewerConfig = field(default_factory=ViewerConfig)
     """3D view (viser) on 127.0.0.1; port 0 (the default here) disables it, ``serve`` enables it."""
+    jobs: JobsConfig = field(default_factory=JobsConfig)
 
 
 def _conflict(_req: Request, exc: Exception) -> JSONResponse:
@@ -134,14 +136,15 @@ def create_app(
     _storage_handlers(app)
     _document_errors(app)
 
-    from server.api import admin, episodes, labeling, login, station
+    from server.api import admin, episodes, jobs, labeling, login, station
     from server.api import deploy as deploy_api
     from server.api import streams as stream_api
     from server.ws import router as ws_router
 
-    for module in (station, episodes, stream_api, labeling, admin, deploy_api, login):
+    for module in (station, episodes, stream_api, labeling, admin, deploy_api, login, jobs):
         app.include_router(module.router, prefix="/api")
     labeling.install(app, settings)
+    jobs.install(app, settings)
     app.include_router(ws_router)
 
     if (WEB_DIR / "static").is_dir():

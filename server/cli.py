@@ -23,6 +23,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "experiment.cli",
     "controller.hardware.cli",
     "server.serve",
+    "server.jobs.cli",
     "storage.fsck",
     "storage.index.reindex",
     "policy.deploy.evaluate",
