@@ -1,33 +1,75 @@
-"""Per-step cost of the two-sensor tactile pipeline: DIS (deployed) against Farneback (reference).
+"""Per-step cost and accuracy of the two-sensor tactile pipeline, against its pre-#19 self and Farneback.
 
-Both sensors are rendered with a moving, pressing and shearing contact, calibrated, and then
-processed step by step through ``DualTactileProcessor`` (left and right concurrently) for a fixed
-wall-clock time per configuration. Prints median and p99 milliseconds per step (both sensors) and
-the Farneback/DIS ratio, at 320x240 and 640x480, plus a sequential DIS row (no left/right
-concurrency) and the renderer's cost per frame for reference. Flow runs on the contact window as
-deployed (``--full-frame-flow`` for the whole image). Target: median <= 4 ms per step for two
-320x240 sensors with DIS.
+Both sensors are rendered with a moving, pressing and shearing contact, calibrated, and processed
+step by step (both sensors per step) for a fixed wall-clock time per configuration, at 320x240 and
+640x480. Rows (ms per step for TWO sensors, median and p99):
 
-    python benchmarks/bench_tactile.py --seconds 3 --cv-threads 1
+* ``before #19: dis``   the pipeline as it was before issue #19 (``tactile_before_19``), through
+  ``DualTactileProcessor`` (left and right concurrently): the in-run baseline every ratio refers to;
+* ``lk (deployed)``     today's default (Lucas-Kanade points), concurrently and sequentially;
+* ``farneback``         dense Farneback flow (the reference method) with today's preprocessing.
+
+Accuracy, on the same renderer with its ground truth, for the old and the new pipeline (and
+Farneback): the shear error against the rendered shear over the moving-contact sequence (mean and p95
+of |estimate - truth| in px, and the gain = projection of the estimate on the truth), and the slip
+events on the moving-contact sequence (smooth shear: every event is a false alarm) and on the same
+sequence with three stick-slip jumps of the shear (events at the jumps are hits).
+
+Targets (issue #19): two 320x240 sensors <= 2 ms median per step, Farneback in the same run >= 8x
+slower, 640x480 <= 6 ms; shear error and slip events not worse than before. Absolute milliseconds
+depend on the machine and its load (a shared 2-core VM varies several-fold): read the ratios to the
+in-run baseline and the machine reference printed first (benchmarks/README.md).
+
+    python benchmarks/bench_tactile.py --seconds 3 --cv-threads 1 [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from machine_reference import measure_reference
+from tactile_before_19 import BeforeTactileProcessor
+
 from controller.sim.tactile_render import ContactState, GelRenderer, RendererConfig
-from controller.tactile import DualTactileProcessor, FlowMethod, TactileConfig, TactileProcessor, calibrate
+from controller.tactile import (
+    DualTactileProcessor,
+    FlowMethod,
+    SensorCalibration,
+    TactileConfig,
+    TactileProcessor,
+    calibrate,
+)
 from controller.types import Frame
 
 SIZES = ((240, 320), (480, 640))
 SEQUENCE_FRAMES = 100
+SLIP_FRAMES = (25, 50, 75)
+"""Frames of the slipping sequence at which the shear jumps (stick-slip)."""
+SLIP_JUMP_PX = (1.2, -0.8)
+"""The jump at 320x240 (scaled with the image width): well above the 0.3 px minimum slip change."""
+TARGET_SMALL_MS = 2.0
+TARGET_LARGE_MS = 6.0
+TARGET_FARNEBACK_RATIO = 8.0
+
+Processor = Callable[[SensorCalibration, TactileConfig], TactileProcessor]
+PIPELINES: dict[str, tuple[Processor, FlowMethod]] = {
+    "before #19: dis": (BeforeTactileProcessor, FlowMethod.DIS),
+    "lk (deployed)": (TactileProcessor, FlowMethod.LK),
+    "farneback": (TactileProcessor, FlowMethod.FARNEBACK),
+}
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,32 +78,75 @@ class Timing:
     median_ms: float
     p99_ms: float
     steps: int
+    ratio_to_before: float = float("nan")
 
 
-def moving_contact(k: int) -> ContactState:
-    """A contact that wanders, presses harder and softer, and shears back and forth (25 Hz steps)."""
+@dataclass(frozen=True, slots=True)
+class Accuracy:
+    """Shear against the renderer's truth and slip events, one pipeline, one size."""
+
+    pipeline: str
+    shear_error_mean_px: float
+    shear_error_p95_px: float
+    shear_gain: float
+    slip_threshold_px: float
+    slip_events_moving: int
+    slip_hits: int
+    slip_jumps: int
+    slip_false_alarms: int
+
+
+def moving_contact(k: int, scale: float = 1.0) -> ContactState:
+    """A contact that wanders, presses harder and softer, and shears back and forth (25 Hz steps);
+    shear in pixels of a 320-wide image times ``scale``."""
     t = k * 0.04
     return ContactState(normal_force_n=0.25 + 0.15 * math.sin(2.1 * t), cx=0.3 * math.sin(0.9 * t),
                         cy=0.2 * math.cos(0.7 * t), rx=0.22 + 0.05 * math.sin(1.3 * t), ry=0.33,
-                        shear_x_px=2.0 * math.sin(3.0 * t), shear_y_px=-1.0 + 0.5 * math.cos(2.0 * t))
+                        shear_x_px=scale * 2.0 * math.sin(3.0 * t),
+                        shear_y_px=scale * (-1.0 + 0.5 * math.cos(2.0 * t)))
 
 
-def render_sequences(height: int, width: int) -> tuple[list[list[Frame]], list[list[Frame]], float]:
-    """Calibration and moving-contact frames for both sensors, and the renderer's ms per frame."""
-    calibration_frames, streams = [], []
+def slipping_contact(k: int, scale: float = 1.0) -> ContactState:
+    """``moving_contact`` whose shear jumps by ``SLIP_JUMP_PX`` at each of ``SLIP_FRAMES``, alternating
+    in sign (stick-slip: the jump persists until the next one)."""
+    state = moving_contact(k, scale)
+    jumps = sum(1 for f in SLIP_FRAMES if k >= f)
+    offset = scale * (jumps % 2)
+    return replace(state, shear_x_px=state.shear_x_px + offset * SLIP_JUMP_PX[0],
+                   shear_y_px=state.shear_y_px + offset * SLIP_JUMP_PX[1])
+
+
+@dataclass
+class Sequences:
+    calibration: list[list[Frame]]
+    moving: list[list[Frame]]
+    slipping: list[list[Frame]]
+    truth_moving: np.ndarray  # (frames, 2) px
+    truth_slipping: np.ndarray
+    render_ms: float
+
+
+def render_sequences(height: int, width: int) -> Sequences:
+    """Calibration, moving-contact and slipping frames for both sensors, with the true shear."""
+    scale = 1.0  # shear in pixels at every size (the renderer's unit), so the moving sequence stays slip-free
+    calibration, moving, slipping = [], [], []
     render_s = []
     for seed in (1, 2):
         renderer = GelRenderer(RendererConfig(height=height, width=width), seed=seed)
-        calibration_frames.append([Frame(renderer.render(ContactState.no_contact()), i, 0.04 * i)
-                                   for i in range(TactileConfig().calibration_frames)])
+        calibration.append([Frame(renderer.render(ContactState.no_contact()), i, 0.04 * i)
+                            for i in range(TactileConfig().calibration_frames)])
         stream = []
         for k in range(SEQUENCE_FRAMES):
             start = time.perf_counter()
-            image = renderer.render(moving_contact(k))
+            image = renderer.render(moving_contact(k, scale))
             render_s.append(time.perf_counter() - start)
             stream.append(Frame(image, 1000 + k, 0.04 * k))
-        streams.append(stream)
-    return calibration_frames, streams, 1e3 * float(np.median(render_s))
+        moving.append(stream)
+        slipping.append([Frame(renderer.render(slipping_contact(k, scale)), 2000 + k, 0.04 * k)
+                         for k in range(SEQUENCE_FRAMES)])
+    truth = [np.array([(s.shear_x_px, s.shear_y_px) for s in (f(k, scale) for k in range(SEQUENCE_FRAMES))])
+             for f in (moving_contact, slipping_contact)]
+    return Sequences(calibration, moving, slipping, truth[0], truth[1], 1e3 * float(np.median(render_s)))
 
 
 def time_steps(step: Callable[[int], object], seconds: float) -> tuple[float, float, int]:
@@ -77,31 +162,59 @@ def time_steps(step: Callable[[int], object], seconds: float) -> tuple[float, fl
     return float(np.median(ms)), float(np.percentile(ms, 99)), len(durations)
 
 
+def accuracy(name: str, make: Processor, config: TactileConfig, calibration: SensorCalibration,
+             seqs: Sequences) -> Accuracy:
+    """Left sensor: shear error on the moving sequence, slip events on both sequences."""
+    processor = make(calibration, config)
+    moving = [processor.process(f) for f in seqs.moving[0]]
+    estimate = np.array([(m.shear_x_px, m.shear_y_px) for m in moving])
+    truth = seqs.truth_moving
+    error = np.linalg.norm(estimate - truth, axis=1)
+    strong = np.linalg.norm(truth, axis=1) > 0.5
+    gain = (estimate * truth).sum(axis=1)[strong] / (truth * truth).sum(axis=1)[strong]
+    processor.reset()
+    slipping = [processor.process(f) for f in seqs.slipping[0]]
+    slips = {k for k, m in enumerate(slipping) if m.slip}
+    hits = len(slips & set(SLIP_FRAMES))
+    return Accuracy(name, float(error.mean()), float(np.percentile(error, 95)), float(np.median(gain)),
+                    processor.slip_threshold_px, sum(m.slip for m in moving), hits, len(SLIP_FRAMES),
+                    len(slips - set(SLIP_FRAMES)))
+
+
 def bench_size(height: int, width: int, seconds: float,
-               full_frame_flow: bool = False) -> tuple[list[Timing], float]:
-    calibration_frames, streams, render_ms = render_sequences(height, width)
+               full_frame_flow: bool = False) -> tuple[list[Timing], list[Accuracy], float]:
+    seqs = render_sequences(height, width)
     base = TactileConfig(flow_roi=not full_frame_flow)
-    calibrations = [calibrate(frames, base, side)
-                    for frames, side in zip(calibration_frames, ("left", "right"), strict=True)]
-    left_frames, right_frames = streams
-    timings = []
-    for method in (FlowMethod.DIS, FlowMethod.FARNEBACK):
+    left_frames, right_frames = seqs.moving
+    timings: list[Timing] = []
+    accuracies: list[Accuracy] = []
+    for name, (make, method) in PIPELINES.items():
         config = replace(base, flow=method)
-        with DualTactileProcessor(TactileProcessor(calibrations[0], config),
-                                  TactileProcessor(calibrations[1], config)) as dual:
+        # Calibration measures the shear noise with the pipeline's own flow (the slip threshold).
+        calibrations = [calibrate(frames, config, side)
+                        for frames, side in zip(seqs.calibration, ("left", "right"), strict=True)]
+        accuracies.append(accuracy(name, make, config, calibrations[0], seqs))
+        with DualTactileProcessor(make(calibrations[0], config), make(calibrations[1], config)) as dual:
             def step(k: int, dual: DualTactileProcessor = dual) -> object:
                 i = k % SEQUENCE_FRAMES
                 return dual.process(left_frames[i], right_frames[i])
 
-            timings.append(Timing(f"{method.value} (parallel)", *time_steps(step, seconds)))
-    left, right = (TactileProcessor(c, base) for c in calibrations)
+            timings.append(Timing(f"{name} (parallel)", *time_steps(step, seconds)))
+        if method is FlowMethod.LK:
+            left, right = (make(c, config) for c in calibrations)
 
-    def sequential(k: int) -> object:
-        i = k % SEQUENCE_FRAMES
-        return left.process(left_frames[i]), right.process(right_frames[i])
+            def sequential(k: int, left: TactileProcessor = left, right: TactileProcessor = right) -> object:
+                i = k % SEQUENCE_FRAMES
+                return left.process(left_frames[i]), right.process(right_frames[i])
 
-    timings.append(Timing("dis (sequential)", *time_steps(sequential, seconds)))
-    return timings, render_ms
+            timings.append(Timing(f"{name} (sequential)", *time_steps(sequential, seconds)))
+    before = timings[0].median_ms
+    timings = [replace(t, ratio_to_before=t.median_ms / before) for t in timings]
+    return timings, accuracies, seqs.render_ms
+
+
+def _row(timings: list[Timing], label: str) -> Timing:
+    return next(t for t in timings if t.label == label)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -113,21 +226,56 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--small-only", action="store_true", help="only 320x240")
     parser.add_argument("--full-frame-flow", action="store_true",
                         help="flow over the whole image instead of the contact window (flow_roi=False)")
+    parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args(argv)
+    reference = measure_reference()
     if args.cv_threads >= 0:
         cv2.setNumThreads(args.cv_threads)
     where = "full frame" if args.full_frame_flow else "contact window"
+    print(reference.line())
     print(f"OpenCV {cv2.__version__}, cv2 threads {cv2.getNumThreads()}, {args.seconds:g} s per row; "
-          f"ms per step for TWO sensors, flow on the {where}")
-    print(f"{'size':>8} {'pipeline':<22} {'median':>8} {'p99':>8} {'steps':>6} {'ratio':>7}")
+          f"ms per step for TWO sensors, flow on the {where}; ratio = median / 'before #19' median")
+    result: dict[str, object] = {"benchmark": "bench_tactile", "seconds": args.seconds,
+                                 "machine_reference": reference.as_dict(), "sizes": {}}
+    targets: dict[str, bool] = {}
     for height, width in SIZES[:1] if args.small_only else SIZES:
-        timings, render_ms = bench_size(height, width, args.seconds, args.full_frame_flow)
-        dis = timings[0].median_ms
-        for timing in timings:
-            ratio = timing.median_ms / dis
-            print(f"{width}x{height:<4} {timing.label:<22} {timing.median_ms:8.2f} {timing.p99_ms:8.2f} "
-                  f"{timing.steps:6d} {ratio:6.1f}x")
-        print(f"{width}x{height:<4} {'render (one frame)':<22} {render_ms:8.2f}")
+        timings, accuracies, render_ms = bench_size(height, width, args.seconds, args.full_frame_flow)
+        size = f"{width}x{height}"
+        print(f"\n{'size':>8} {'pipeline':<28} {'median':>8} {'p99':>8} {'steps':>6} {'vs before':>10}")
+        for t in timings:
+            print(f"{size:>8} {t.label:<28} {t.median_ms:8.2f} {t.p99_ms:8.2f} {t.steps:6d} "
+                  f"{t.ratio_to_before:9.2f}x")
+        print(f"{size:>8} {'render (one frame)':<28} {render_ms:8.2f}")
+        new = _row(timings, "lk (deployed) (parallel)")
+        farneback = _row(timings, "farneback (parallel)")
+        speedup = 1.0 / new.ratio_to_before
+        fb_ratio = farneback.median_ms / new.median_ms
+        print(f"{size:>8} speed-up over before #19: {speedup:.2f}x; farneback / deployed: {fb_ratio:.1f}x")
+        print(f"{size:>8} {'accuracy':<28} {'err mean':>9} {'err p95':>8} {'gain':>6} {'slip thr':>9} "
+              f"{'moving':>7} {'hits':>6} {'false':>6}")
+        for a in accuracies:
+            print(f"{size:>8} {a.pipeline:<28} {a.shear_error_mean_px:9.3f} {a.shear_error_p95_px:8.3f} "
+                  f"{a.shear_gain:6.3f} {a.slip_threshold_px:9.3f} {a.slip_events_moving:7d} "
+                  f"{a.slip_hits:3d}/{a.slip_jumps:<2d} {a.slip_false_alarms:6d}")
+        result["sizes"][size] = {  # type: ignore[index]
+            "timings": [asdict(t) for t in timings], "accuracy": [asdict(a) for a in accuracies],
+            "render_ms": render_ms, "speedup_over_before": speedup, "farneback_over_deployed": fb_ratio}
+        before_acc, new_acc = accuracies[0], accuracies[1]
+        limit = TARGET_SMALL_MS if width == 320 else TARGET_LARGE_MS
+        targets[f"{size}_median_le_{limit:g}ms"] = new.median_ms <= limit
+        if width == 320:
+            targets[f"{size}_farneback_ge_{TARGET_FARNEBACK_RATIO:g}x"] = fb_ratio >= TARGET_FARNEBACK_RATIO
+        targets[f"{size}_shear_error_not_worse"] = (new_acc.shear_error_mean_px
+                                                    <= before_acc.shear_error_mean_px * 1.05)
+        targets[f"{size}_slip_not_worse"] = (new_acc.slip_hits >= before_acc.slip_hits
+                                             and new_acc.slip_false_alarms + new_acc.slip_events_moving
+                                             <= before_acc.slip_false_alarms + before_acc.slip_events_moving)
+    result["targets"] = targets
+    print("\ntargets (absolute ms are this machine at this moment; compare ratios across machines):")
+    for name, ok in targets.items():
+        print(f"  [{'MET' if ok else 'NOT MET'}] {name}")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
     return 0
 
 

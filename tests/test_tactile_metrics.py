@@ -242,3 +242,77 @@ def test_processor_rejects_an_invalid_config(calibration: SensorCalibration) -> 
 
 def test_noise_stats_type_is_kept(calibration: SensorCalibration) -> None:
     assert isinstance(calibration.noise, SensorNoise)
+
+
+def test_color_difference_equals_the_float_channel_sum() -> None:
+    import cv2
+
+    from controller.tactile import color_difference
+
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        image, baseline = (rng.integers(0, 256, (37, 53, 3), dtype=np.uint8) for _ in range(2))
+        reference = cv2.transform(cv2.absdiff(image, baseline), np.ones((1, 3), np.float32))
+        assert np.array_equal(color_difference(image, baseline), reference)
+
+
+def test_dis_variant_recovers_shear_too(sensor: Sensor, calibration: SensorCalibration) -> None:
+    processor = TactileProcessor(calibration, dataclasses.replace(CONFIG, flow=FlowMethod.DIS))
+    state = ContactState(normal_force_n=0.3, shear_x_px=2.0, shear_y_px=-1.0)
+    metrics = processor.process(sensor.frame(state))
+    assert _angle_error_deg(metrics.shear_x_px, metrics.shear_y_px, 2.0, -1.0) < 10.0
+    assert metrics.shear_mag_px == pytest.approx(math.hypot(2.0, 1.0), rel=0.3)
+
+
+def test_lucas_kanade_reads_the_rendered_shear_closer_than_dense_dis(sensor: Sensor,
+                                                                     calibration: SensorCalibration) -> None:
+    assert CONFIG.flow is FlowMethod.LK
+    lk = TactileProcessor(calibration, CONFIG)
+    dis = TactileProcessor(calibration, dataclasses.replace(CONFIG, flow=FlowMethod.DIS))
+    errors: dict[str, list[float]] = {"lk": [], "dis": []}
+    for k in range(12):
+        sx, sy = 2.0 * math.sin(0.5 * k), -1.0 + 0.6 * math.cos(0.4 * k)
+        state = ContactState(normal_force_n=0.3, cx=0.2 * math.sin(k), shear_x_px=sx, shear_y_px=sy)
+        frame = sensor.frame(state)
+        for name, processor in (("lk", lk), ("dis", dis)):
+            m = processor.process(frame)
+            errors[name].append(math.hypot(m.shear_x_px - sx, m.shear_y_px - sy))
+    assert max(errors["lk"]) < 0.15
+    assert np.mean(errors["lk"]) <= np.mean(errors["dis"])
+
+
+def test_lucas_kanade_tracks_a_bounded_number_of_grid_points(calibration: SensorCalibration) -> None:
+    processor = TactileProcessor(calibration, CONFIG)
+    height, width = calibration.image_shape[:2]
+    mask = np.full((height, width), 255, np.uint8)
+    points = processor._grid_points(mask, 0, 0)
+    assert points is not None and 4 <= len(points) <= CONFIG.lucas_kanade.max_points
+    # The grid is fixed to the image: a window at another origin sees the same image points.
+    step = CONFIG.lucas_kanade.grid_px
+    small = np.full((40, 40), 255, np.uint8)
+    a, b = processor._grid_points(small, 100, 60), processor._grid_points(small, 103, 61)
+    assert a is not None and b is not None
+    assert np.all((a[:, 0, 0] + 100 - step // 2) % step == 0)
+    assert np.all((b[:, 0, 0] + 103 - step // 2) % step == 0)
+    assert np.all((b[:, 0, 1] + 61 - step // 2) % step == 0)
+
+
+def test_a_mask_without_grid_points_falls_back_to_the_dense_mean(sensor: Sensor,
+                                                                 calibration: SensorCalibration) -> None:
+    lk = TactileProcessor(calibration, CONFIG)
+    dis = TactileProcessor(calibration, dataclasses.replace(CONFIG, flow=FlowMethod.DIS))
+    image = sensor.frame(ContactState(normal_force_n=0.3, shear_x_px=1.5)).image
+    mask = np.zeros(image.shape[:2], np.uint8)
+    mask[121:123, 161:163] = 255  # 2x2 pixels between the grid points (grid at 4 + 8k)
+    assert lk._grid_points(mask, 0, 0) is None
+    assert lk.shear_in(image, mask) == pytest.approx(dis.shear_in(image, mask))
+
+
+@pytest.mark.parametrize(("field", "value"), [("window_px", 8), ("max_points", 2), ("levels", 9),
+                                              ("outlier_px", 0.0), ("grid_px", 1)])
+def test_lucas_kanade_params_are_validated(calibration: SensorCalibration, field: str, value: object) -> None:
+    from controller.tactile.config import LucasKanadeParams
+
+    bad = dataclasses.replace(CONFIG, lucas_kanade=dataclasses.replace(LucasKanadeParams(), **{field: value}))
+    with pytest.raises(ValueError, match=f"lucas_kanade.{field}"):
+        TactileProcessor(calibration, bad)

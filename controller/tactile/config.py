@@ -13,8 +13,14 @@ from controller.config_loader import require
 
 
 class FlowMethod(StrEnum):
-    """Dense optical flow used for shear: DIS (default, fast) or Farneback (benchmark reference)."""
+    """Optical flow used for shear.
 
+    ``lk`` (default): sparse pyramidal Lucas-Kanade on a grid of points inside the contact mask, the
+    mean of their displacements; ``dis``: dense DIS flow, mean inside the mask (the pre-#19 default);
+    ``farneback``: dense Farneback flow, mean inside the mask (benchmark reference).
+    """
+
+    LK = "lk"
     DIS = "dis"
     FARNEBACK = "farneback"
 
@@ -48,6 +54,40 @@ class FarnebackParams:
 
 
 @dataclass(frozen=True, slots=True)
+class LucasKanadeParams:
+    """``cv2.calcOpticalFlowPyrLK`` on a grid of points inside the contact mask.
+
+    ``grid_px``: spacing of the points (the grid is coarsened so at most ``max_points`` points are
+    tracked, which bounds the cost at any resolution and contact size); ``window_px``: LK window side;
+    ``levels``: pyramid levels above the full image (``maxLevel``); ``iterations`` and ``epsilon_px``:
+    the per-level stopping criteria; points whose displacement is more than ``outlier_px`` from the
+    points' median displacement (in x or y) are left out of the mean (mistracked texture).
+    Defaults measured on the synthetic renderer's moving-contact sequence (bench_tactile.py): a 9 px
+    window at full resolution tracks the fine gel texture (at half resolution, what DIS at finest
+    scale 1 sees, it is too fine for LK); 32 points read the shear as well as 64; without the outlier
+    rule 2-3 mistracked points per 100 frames raised false slip events.
+    """
+
+    grid_px: int = 8
+    max_points: int = 32
+    window_px: int = 9
+    levels: int = 2
+    iterations: int = 10
+    epsilon_px: float = 0.01
+    outlier_px: float = 1.0
+
+    def validate(self) -> None:
+        require(2 <= self.grid_px <= 64, "grid_px", "must be 2..64 pixels")
+        require(4 <= self.max_points <= 4096, "max_points", "must be 4..4096")
+        require(5 <= self.window_px <= 51 and self.window_px % 2 == 1, "window_px",
+                "must be an odd number of pixels in 5..51")
+        require(0 <= self.levels <= 5, "levels", "must be 0..5")
+        require(1 <= self.iterations <= 100, "iterations", "must be 1..100")
+        require(0.0 < self.epsilon_px <= 1.0, "epsilon_px", "must be in (0, 1] px")
+        require(0.0 < self.outlier_px <= 20.0, "outlier_px", "must be in (0, 20] px")
+
+
+@dataclass(frozen=True, slots=True)
 class TactileConfig:
     """Calibration and processing parameters shared by both sensors.
 
@@ -62,8 +102,9 @@ class TactileConfig:
     patch) because a non-contact frame has no contact region to measure shear in.
 
     Processing: pixels above the threshold, opened with a ``morph_kernel_px`` square, form the contact
-    mask; below ``min_contact_area`` there is no contact. Shear flow (``flow``: DIS with
-    ``dis_preset`` and ``dis_finest_scale`` (-1 keeps the preset's), or Farneback with ``farneback``)
+    mask; below ``min_contact_area`` there is no contact. Shear flow (``flow``: Lucas-Kanade points with
+    ``lucas_kanade``, DIS with ``dis_preset`` and ``dis_finest_scale`` (-1 keeps the preset's), or
+    Farneback with ``farneback``)
     runs on high-passed grey images (``flow_highpass_sigma_px``, 0 disables) over the mask's bounding
     box grown by ``flow_margin_px`` when ``flow_roi`` (full frame otherwise). Slip is flagged when
     the shear change between consecutive contact frames exceeds
@@ -84,11 +125,12 @@ class TactileConfig:
     noise_probe_area: float = 0.14
     morph_kernel_px: int = 3
     min_contact_area: float = 0.001
-    flow: FlowMethod = FlowMethod.DIS
+    flow: FlowMethod = FlowMethod.LK
     dis_preset: DisPreset = DisPreset.ULTRAFAST
     dis_finest_scale: int = 1
     flow_highpass_sigma_px: float = 3.0
     farneback: FarnebackParams = field(default_factory=FarnebackParams)
+    lucas_kanade: LucasKanadeParams = field(default_factory=LucasKanadeParams)
     flow_roi: bool = True
     flow_margin_px: int = 16
     slip_min_change_px: float = 0.3
@@ -110,7 +152,7 @@ class TactileConfig:
         require(0.001 <= self.noise_probe_area <= 0.7, "noise_probe_area", "must be in [0.001, 0.7]")
         require(self.morph_kernel_px in (1, 3, 5, 7), "morph_kernel_px", "must be 1, 3, 5 or 7 pixels")
         require(0.0 <= self.min_contact_area < 0.5, "min_contact_area", "must be in [0, 0.5)")
-        require(_is_member(FlowMethod, self.flow), "flow", "must be 'dis' or 'farneback'")
+        require(_is_member(FlowMethod, self.flow), "flow", "must be 'lk', 'dis' or 'farneback'")
         require(_is_member(DisPreset, self.dis_preset), "dis_preset",
                 "must be 'ultrafast', 'fast' or 'medium'")
         require(-1 <= self.dis_finest_scale <= 4, "dis_finest_scale", "must be -1 (preset's) or 0..4")

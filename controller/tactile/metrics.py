@@ -26,14 +26,24 @@ Pipeline (each step OpenCV, on uint8 images):
 4. ``contact_area``: fraction of the image in the mask.
 5. ``cop_x, cop_y``: the |d|-weighted (F_n-weighted) centroid of the mask (``cv2.moments``),
    normalized to -1..1 with 0 at the image centre, +x right, +y down.
-6. Shear: dense optical flow from the baseline grey image to the current grey image (DIS by default,
-   Farneback as the reference), mean flow vector inside the mask. Both images are high-passed
-   first (grey minus its Gaussian blur, ``flow_highpass_sigma_px``): contact shading otherwise reads
-   as several pixels of false motion, while the fine gel texture the flow must track survives.
-   DIS runs with the ULTRAFAST preset at finest scale 1 (half resolution): on rendered frames
-   FAST/ULTRAFAST at their preset scale 2 under-read shear by up to ~50 % (patch-boundary blur at
-   quarter resolution), scale 1 reads 91-101 % of it with a few degrees of direction error, for
-   ~0.6 ms of flow per sensor and default contact on a 2-core CPU.
+6. Shear: optical flow from the baseline grey image to the current grey image, averaged over the
+   contact. Both images are high-passed first (grey minus its Gaussian blur,
+   ``flow_highpass_sigma_px``): contact shading otherwise reads as several pixels of false motion,
+   while the fine gel texture the flow must track survives. Three methods (``flow``):
+
+   * ``lk`` (default since #19): sparse pyramidal Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``) on a
+     regular grid of points inside the mask (``lucas_kanade.grid_px`` apart, coarsened to at most
+     ``lucas_kanade.max_points``; the grid is fixed to the image so the same gel points are tracked
+     frame after frame); shear is the mean displacement of the points LK tracked. The reflex only
+     needs that mean, and a few dozen points carry it: on the renderer's moving-contact sequence it
+     reads the ground-truth shear with a smaller error than DIS (benchmarks/bench_tactile.py prints
+     both) at a fraction of the cost (DIS has a ~0.4 ms floor per call even on a small window). If no
+     point can be tracked the dense DIS mean is used for that frame.
+   * ``dis``: dense DIS flow, ULTRAFAST preset at finest scale 1 (half resolution), mean inside the
+     mask (the default before #19): FAST/ULTRAFAST at their preset scale 2 under-read shear by up to
+     ~50 % on rendered frames, scale 1 reads 91-101 % of it.
+   * ``farneback``: dense Farneback flow, mean inside the mask (the benchmark's reference).
+
    The flow is computed only on the mask's bounding box grown by ``flow_margin_px`` (at least
    ``_MIN_FLOW_SIDE_PX`` per side; the grey crop is filtered with enough context to equal the
    full-frame filter): the mean inside the mask then matches the full-frame flow to a few hundredths
@@ -56,7 +66,7 @@ import cv2
 import numpy as np
 
 from controller.config_loader import validate_tree
-from controller.tactile.config import DisPreset, FlowMethod, TactileConfig
+from controller.tactile.config import DisPreset, FlowMethod, LucasKanadeParams, TactileConfig
 from controller.types import Frame, SideMetrics
 
 if TYPE_CHECKING:
@@ -65,7 +75,6 @@ if TYPE_CHECKING:
 FN_SCALE = 100.0
 """F_n = FN_SCALE * mean(mask * |d|) / 255: a percentage of a full-scale difference."""
 
-_CHANNEL_SUM = np.ones((1, 3), dtype=np.float32)  # |d| = |dB| + |dG| + |dR|, saturated at 255
 _MIN_FLOW_SIDE_PX = 32  # DIS needs a few patches per side and at least two pyramid levels
 _HIGHPASS_GAIN = 4.0
 
@@ -88,8 +97,13 @@ class ContactRegion:
 
 
 def color_difference(image: np.ndarray, baseline: np.ndarray) -> np.ndarray:
-    """``|d|`` per pixel: sum over B, G, R of the absolute differences (HxW uint8, saturated)."""
-    return cv2.transform(cv2.absdiff(image, baseline), _CHANNEL_SUM)
+    """``|d|`` per pixel: sum over B, G, R of the absolute differences (HxW uint8, saturated).
+
+    Two saturating uint8 adds give exactly min(|dB| + |dG| + |dR|, 255) (every partial sum is
+    non-negative), ~3x faster than the float ``cv2.transform`` used before #19 (tested equal).
+    """
+    blue, green, red = cv2.split(cv2.absdiff(image, baseline))
+    return cv2.add(cv2.add(blue, green), red)
 
 
 def frame_problem(frame: Frame | None, shape: tuple[int, ...]) -> str | None:
@@ -124,14 +138,21 @@ class TactileProcessor:
         self._kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (size, size)) if size > 1 else None
         self._flow_method = FlowMethod(config.flow)
         self._dis = None
-        if self._flow_method is FlowMethod.DIS:
+        if self._flow_method in (FlowMethod.DIS, FlowMethod.LK):  # LK falls back to DIS (see docstring)
             self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[DisPreset(config.dis_preset)])
             if config.dis_finest_scale >= 0:
                 self._dis.setFinestScale(config.dis_finest_scale)
+        lk: LucasKanadeParams = config.lucas_kanade
+        self._lk = lk
+        self._lk_criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, lk.iterations, lk.epsilon_px)
         self.slip_threshold_px = max(config.slip_min_change_px,
                                      config.slip_noise_factor * calibration.noise.shear_change_px.p99)
         sigma = config.flow_highpass_sigma_px
         self._highpass_radius = math.ceil(3.0 * sigma) if sigma > 0.0 else 0
+        # GaussianBlur's bit-exact uint8 path costs ~5x a separable filter with the same kernel on
+        # a 19-tap kernel; the results differ by at most one grey level.
+        self._highpass_kernel = (cv2.getGaussianKernel(2 * self._highpass_radius + 1, sigma)
+                                 if self._highpass_radius else None)
         self._baseline_flow = self._flow_input(self._baseline_gray)
         self._prev_shear: tuple[float, float] | None = None
 
@@ -225,9 +246,57 @@ class TactileProcessor:
         padded = self._flow_input(cv2.cvtColor(image[py0:py1, px0:px1], cv2.COLOR_BGR2GRAY))
         current = np.ascontiguousarray(padded[y0 - py0:y1 - py0, x0 - px0:x1 - px0])
         previous = np.ascontiguousarray(self._baseline_flow[y0:y1, x0:x1])
+        window_mask = mask[y0:y1, x0:x1]
+        if self._flow_method is FlowMethod.LK:
+            tracked = self._tracked_shear(previous, current, window_mask, x0, y0)
+            if tracked is not None:
+                return tracked
         flow = self._flow(previous, current)
-        mean_x, mean_y, _, _ = cv2.mean(flow, mask=mask[y0:y1, x0:x1])
+        mean_x, mean_y, _, _ = cv2.mean(flow, mask=window_mask)
         return float(mean_x), float(mean_y)
+
+    def _tracked_shear(self, previous: np.ndarray, current: np.ndarray, window_mask: np.ndarray,
+                       x0: int, y0: int) -> tuple[float, float] | None:
+        """Mean LK displacement of grid points inside ``window_mask`` (window origin ``x0, y0`` in
+        the image), or None when no point could be tracked."""
+        points = self._grid_points(window_mask, x0, y0)
+        if points is None:
+            return None
+        lk = self._lk
+        moved, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, points, None,
+                                                    winSize=(lk.window_px, lk.window_px),
+                                                    maxLevel=lk.levels, criteria=self._lk_criteria)
+        good = status.reshape(-1) == 1
+        if not good.any():
+            return None
+        shift = (moved - points).reshape(-1, 2)[good].astype(np.float64)
+        # A point LK locked onto the wrong texture is off by pixels, not hundredths: drop points
+        # farther than outlier_px from the median displacement before averaging.
+        offset = np.abs(shift - np.median(shift, axis=0)).max(axis=1)
+        inliers = shift[offset <= lk.outlier_px]
+        mean_x, mean_y = (inliers if inliers.size else shift).mean(axis=0)
+        return float(mean_x), float(mean_y)
+
+    def _grid_points(self, window_mask: np.ndarray, x0: int, y0: int) -> np.ndarray | None:
+        """Nx1x2 float32 window coordinates of the image-fixed grid points inside the mask."""
+        lk = self._lk
+        inside = cv2.countNonZero(window_mask)
+        if inside == 0:
+            return None
+        step = max(lk.grid_px, math.ceil(math.sqrt(inside / lk.max_points)))
+        # Grid fixed to the image (points at step/2 + k*step), so consecutive frames track the same
+        # gel points whatever the window.
+        off_x, off_y = (step // 2 - x0) % step, (step // 2 - y0) % step
+        rows, cols = np.nonzero(window_mask[off_y::step, off_x::step])
+        if rows.size == 0:
+            return None
+        if rows.size > lk.max_points:
+            keep = np.linspace(0, rows.size - 1, lk.max_points).round().astype(np.intp)
+            rows, cols = rows[keep], cols[keep]
+        points = np.empty((rows.size, 1, 2), dtype=np.float32)
+        points[:, 0, 0] = cols * step + off_x
+        points[:, 0, 1] = rows * step + off_y
+        return points
 
     def _flow_input(self, gray: np.ndarray) -> np.ndarray:
         """High-pass ``gray`` (texture only, amplified x4 around 128) unless disabled.
@@ -236,10 +305,10 @@ class TactileProcessor:
         as motion (up to several pixels of false shear on rendered frames). The gel texture is fine
         grained, so subtracting a Gaussian blur keeps what the flow should track.
         """
-        if self._highpass_radius == 0:
+        if self._highpass_kernel is None:
             return gray
-        size = 2 * self._highpass_radius + 1
-        blurred = cv2.GaussianBlur(gray, (size, size), self.config.flow_highpass_sigma_px)
+        kernel = self._highpass_kernel
+        blurred = cv2.sepFilter2D(gray, -1, kernel, kernel)  # Gaussian, reflect-101 border as before
         return cv2.addWeighted(gray, _HIGHPASS_GAIN, blurred, -_HIGHPASS_GAIN, 128.0)
 
     def _flow_window(self, box: tuple[int, int, int, int], width: int,
