@@ -172,7 +172,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-subscriber", action="store_true", help="run without the telemetry reader")
     parser.add_argument("--no-reference", action="store_true",
                         help="skip the concurrent bare-pacing reference process")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from machine_reference import measure_reference
+
+    machine = measure_reference()  # before the load workers start: the machine itself
+    print(machine.line(), flush=True)
 
     ctx = mp.get_context("spawn")
     stop_load = ctx.Event()
@@ -256,14 +262,34 @@ def main(argv: list[str] | None = None) -> int:
     print(f"overruns: {stats.overruns} (late ticks {stats.late_ticks}, "
           f"skipped periods {stats.skipped_periods})")
     print(replay.summary() if replay else "replay: skipped (no log)")
+    figures: dict[str, object] = {
+        "benchmark": "bench_loop", "seconds": args.seconds, "load_workers": args.load,
+        "machine_reference": machine.as_dict(), "ticks": len(records), "overruns": stats.overruns,
+        "period_dev_p99_ms": percentile(dev_ms, 99), "late_over_2ms": int((late_ms > 2.0).sum()),
+        "lateness_p99_ms": percentile(late_ms, 99), "compute_p99_ms": percentile(compute_ms, 99),
+        "replay_ok": None if replay is None else replay.ok}
     if baseline is not None:
         print(describe_ms("platform reference (bare sleep+spin pacer, own process, same window), "
                           "lateness", baseline[:, 1] * 1e3))
         late, shared = late_ticks_explained(records, baseline, config.period_s)
         print(f"late loop ticks (> 2 ms) overlapping a reference stall within one period: "
               f"{shared} of {late}")
+        pacer_late = int((baseline[:, 1] > 0.002).sum())
+        figures.update({"pacer_late_over_2ms": pacer_late, "pacer_deadlines": len(baseline),
+                        "pacer_lateness_p99_ms": percentile(baseline[:, 1] * 1e3, 99),
+                        "late_without_a_platform_stall": late - shared,
+                        "late_ratio_loop_over_pacer": (late / len(records)) / (pacer_late / len(baseline))
+                        if pacer_late else None})
+        ratio = figures["late_ratio_loop_over_pacer"]
+        print("late ticks per tick, loop / bare pacer (in-run baseline): "
+              + ("n/a (pacer never late)" if ratio is None else f"{ratio:.2f}"))
     met = percentile(dev_ms, 99) <= 2.0 and stats.overruns == 0 and (replay is None or replay.ok)
+    figures["targets_met"] = met
     print(f"targets (period p99 deviation <= 2 ms, zero overruns, replay OK): {'MET' if met else 'NOT MET'}")
+    if args.json is not None:
+        import json
+
+        args.json.write_text(json.dumps(figures, indent=2) + "\n")
     tmp.cleanup()
     return 0 if met else 1
 

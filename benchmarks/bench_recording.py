@@ -12,13 +12,17 @@ Measures, for ``--seconds`` of recording (default 60):
 
 The 25 Hz loop is the real ``controller.loop.ControlLoop`` running the real reflex with its step log.
 
-Measured 2026-12-13 on the 2-core VM (60 s): 0 of 1800 frames refused, stop → durable 0.32 s,
-lerobot 81.8 s (255x). Loop late ticks (> 2 ms) alone / recording / alone: 9 of 749, 55 of 1497,
-16 of 746; the platform reference in the same windows: 23, 47, 40 deadlines late. Late loop ticks
-that no reference stall explains: 1-3 per 375 alone against 4-17 per 750 while recording (30 s
-windows, two runs) — the recorder's encoder threads share the loop's process, so "unchanged" is not
-met; the encoders would have to move to their own process.
-Usage: python benchmarks/bench_recording.py [--seconds 60] [--no-lerobot] [--json out.json]
+Measured 2026-12-13 on the 2-core VM (60 s), encoders still on threads of the loop's process: 0 of
+1800 frames refused, stop → durable 0.32 s, lerobot 81.8 s (255x). Loop late ticks (> 2 ms) alone /
+recording / alone: 9 of 749, 55 of 1497, 16 of 746; the platform reference in the same windows: 23,
+47, 40 deadlines late. Since #19 the encoders run in their own process (``storage.encoder_process``,
+``VideoConfig.own_process``); ``--compare-in-process`` records a second time with the encoders on
+threads of this process, in the same run, as the baseline for the loop's late ticks.
+
+Every run prints the machine reference (``machine_reference.py``) first and the ratios: late ticks
+while recording over late ticks alone (loop and bare pacer), and lerobot's stop-to-durable over ours.
+Usage: python benchmarks/bench_recording.py [--seconds 60] [--no-lerobot] [--compare-in-process]
+       [--json out.json]
 """
 
 from __future__ import annotations
@@ -145,7 +149,7 @@ def station_frame(i: int, images: dict[str, np.ndarray]) -> dict:
                  t_s=time.monotonic())
 
 
-def run_ours(seconds: float, root: Path) -> dict:
+def run_ours(seconds: float, root: Path, own_process: bool = True) -> dict:
     """Loop alone (seconds/2) → recording (seconds) → loop alone (seconds/2), one loop throughout.
 
     The producer builds the same 30 fps frames in every window and hands them to the writer only
@@ -158,6 +162,7 @@ def run_ours(seconds: float, root: Path) -> dict:
     from bench_loop import reference_pacer
 
     from storage.features import reflex_state_names, station_features
+    from storage.video import VideoConfig
     from storage.writer import DatasetWriter
 
     gen = streams()
@@ -169,7 +174,8 @@ def run_ours(seconds: float, root: Path) -> dict:
                             daemon=True)
     reference.start()
     probe.start()
-    writer = DatasetWriter(root, station_features(), enums={"reflex.state": reflex_state_names()})
+    writer = DatasetWriter(root, station_features(), enums={"reflex.state": reflex_state_names()},
+                           video=VideoConfig(own_process=own_process))
     add_s: list[float] = []
     refused = 0
     frame_index = 0
@@ -206,7 +212,8 @@ def run_ours(seconds: float, root: Path) -> dict:
     add = np.asarray(add_s) * 1e3
     size = sum(p.stat().st_size for p in root.rglob("*.mp4"))
     windows = {"loop_alone_before": before, "loop_recording": recording, "loop_alone_after": after}
-    return {"frames_offered": n, "frames_saved": report.length, "refused_frames": refused,
+    return {"encoders": "own process" if own_process else "threads of the loop's process",
+            "frames_offered": n, "frames_saved": report.length, "refused_frames": refused,
             "report_refused_frames": report.refused_frames, "max_queue_depth": report.max_queue_depth,
             "record_wall_s": recording[1] - recording[0], "stop_to_durable_s": durable_s,
             "add_frame_ms_p50": float(np.percentile(add, 50)),
@@ -248,6 +255,53 @@ def run_lerobot(seconds: float, root: Path) -> dict:
             "add_frame_ms_p99": float(np.percentile(add, 99))}
 
 
+def loop_ratios(ours: dict) -> dict[str, float | None]:
+    """Late ticks (> 2 ms) while recording over the mean of the two loop-alone windows, for the loop
+    and for the bare pacer in the same windows (> 1: recording made deadlines later), and the same
+    for the late ticks no pacer stall explains."""
+    def ratio(get) -> float | None:
+        alone = (get(ours["loop_alone_before"]) + get(ours["loop_alone_after"])) / 2.0
+        recording = get(ours["loop_recording"])
+        return None if alone == 0 else recording / alone
+
+    def per_tick(window: dict, key: str) -> float:
+        loop = window["loop"]
+        return (loop[key] or 0) / max(1, loop["ticks"])
+
+    out = {"loop_late_per_tick_recording_over_alone": ratio(lambda w: per_tick(w, "late_over_2ms")),
+           "loop_own_late_per_tick_recording_over_alone": ratio(
+               lambda w: per_tick(w, "late_over_2ms_without_a_platform_stall")),
+           "pacer_late_recording_over_alone": None}
+    if ours["loop_recording"]["platform_reference"] is not None:
+        out["pacer_late_recording_over_alone"] = ratio(
+            lambda w: w["platform_reference"]["late_over_2ms"] / max(1, w["platform_reference"]["deadlines"]))
+    return out
+
+
+def summary_lines(result: dict) -> str:
+    lines = []
+    for name in ("ours", "ours_in_process"):
+        ours = result.get(name)
+        if not ours:
+            continue
+        cells = []
+        for window in ("loop_alone_before", "loop_recording", "loop_alone_after"):
+            w = ours[window]
+            ref = w["platform_reference"] or {}
+            cells.append(f"{window}: loop late {w['loop']['late_over_2ms']}/{w['loop']['ticks']} "
+                         f"(unexplained {w['loop']['late_over_2ms_without_a_platform_stall']}), "
+                         f"pacer late {ref.get('late_over_2ms')}/{ref.get('deadlines')}")
+        lines.append(f"{name} [{ours['encoders']}]: refused {ours['refused_frames']}/"
+                     f"{ours['frames_offered']}, stop->durable {ours['stop_to_durable_s']:.2f} s; "
+                     + "; ".join(cells))
+    lines.append(f"ratios: {json.dumps(result.get('ratios'))}")
+    if "ratios_in_process" in result:
+        lines.append(f"ratios, encoders in the loop's process: {json.dumps(result['ratios_in_process'])}")
+    if "durable_ratio_lerobot_over_ours" in result:
+        lines.append(f"lerobot stop->durable / ours: {result['durable_ratio_lerobot_over_ours']:.1f}x")
+    return "\n".join(lines)
+
+
 def lerobot_python() -> Path | None:
     sys.path.insert(0, str(REPO / "tests" / "lerobot_compat"))
     from venv_helper import venv_python
@@ -260,15 +314,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--no-lerobot", action="store_true")
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--compare-in-process", action="store_true",
+                        help="also record with the encoders on threads of this process "
+                             "(the pre-#19 baseline)")
     parser.add_argument("--lerobot-child", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.lerobot_child:
         print(json.dumps(run_lerobot(args.seconds, args.lerobot_child)))
         return 0
     sys.path.insert(0, str(REPO))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from machine_reference import measure_reference
+
+    reference = measure_reference()
+    print(reference.line(), flush=True)
     work = Path(tempfile.mkdtemp(prefix="bench-recording-"))
     try:
-        result = {"seconds": args.seconds, "ours": run_ours(args.seconds, work / "ours")}
+        result = {"benchmark": "bench_recording", "seconds": args.seconds,
+                  "machine_reference": reference.as_dict(), "ours": run_ours(args.seconds, work / "ours")}
+        result["ratios"] = loop_ratios(result["ours"])
+        if args.compare_in_process:
+            result["ours_in_process"] = run_ours(args.seconds, work / "ours_in_process", own_process=False)
+            result["ratios_in_process"] = loop_ratios(result["ours_in_process"])
         python = None if args.no_lerobot else lerobot_python()
         if python is not None:
             proc = subprocess.run([str(python), __file__, "--seconds", str(args.seconds), "--lerobot-child",
@@ -286,6 +353,7 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(work, ignore_errors=True)
     text = json.dumps(result, indent=2)
     print(text)
+    print(summary_lines(result))
     if args.json:
         args.json.write_text(text)
     ours = result["ours"]

@@ -140,10 +140,16 @@ def post(base: str, path: str, body: dict) -> dict:
         return json.loads(res.read())
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0)
-    args = parser.parse_args()
+    parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = parser.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from machine_reference import measure_reference
+
+    reference = measure_reference()  # before the server starts: the machine, not the server's load
+    print(reference.line(), flush=True)
     port = free_port()
     base = f"127.0.0.1:{port}"
     data = tempfile.mkdtemp(prefix="bench-server-")
@@ -165,7 +171,8 @@ def main() -> int:
                     raise SystemExit("server did not start") from None
                 time.sleep(0.3)
         time.sleep(1.0)
-        results: dict = {"telemetry_idle": telemetry(base, args.seconds)}
+        results: dict = {"benchmark": "bench_server", "machine_reference": reference.as_dict(),
+                         "telemetry_idle": telemetry(base, args.seconds)}
         post(base, "/api/sim/scripted", {"record": True, "task": "benchmark episode"})
         outs: list[dict] = [{}, {}, {}]
         threads = [
@@ -188,6 +195,8 @@ def main() -> int:
         results["host_cpus"] = os.cpu_count()
         results["load_avg_1m"] = round(os.getloadavg()[0], 2)
         print(json.dumps(results, indent=2))
+        if args.json is not None:
+            args.json.write_text(json.dumps(results, indent=2) + "\n")
     finally:
         proc.terminate()
         proc.wait(20)

@@ -14,7 +14,7 @@ import contextlib
 import os
 import queue
 import threading
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
@@ -40,6 +40,8 @@ class VideoConfig:
     each encoder's queue (frames waiting to be encoded); a full queue refuses the frame, counted.
     ``nice`` lowers the CPU priority of each encoder thread (and of the codec threads it starts) so
     the control loop and camera threads win the CPU when both want it (Linux; ignored elsewhere).
+    ``own_process`` runs the encoders in a separate process (``storage.encoder_process``) so the
+    recorder's process keeps only the frame hand-off; False encodes on threads of the caller's process.
     """
 
     codec: str = "libx264"
@@ -51,6 +53,7 @@ class VideoConfig:
     threads: int | None = None
     extra_options: Mapping[str, str] = field(default_factory=dict)
     nice: int = 10
+    own_process: bool = True
 
     def validate(self) -> None:
         require(self.codec in av.codecs_available, "codec", f"{self.codec!r} is not in this PyAV build")
@@ -117,14 +120,20 @@ class StreamEncoder:
     """
 
     def __init__(self, key: str, path: Path, height: int, width: int, fps: int, config: VideoConfig,
-                 image_stats: ImageStats | None = None) -> None:
+                 image_stats: ImageStats | None = None, queue_frames: int | None = None,
+                 on_done: Callable[[int, bool], None] | None = None) -> None:
+        """``queue_frames`` overrides ``config.queue_frames``; ``on_done(index, encoded)`` is called on
+        the encoder thread once a queued frame's image is no longer needed (encoded and sampled, or
+        skipped after a failure): the encoder process uses it to hand the image's slot back."""
         self.key = key
         self.path = path
         self._shape = (height, width)
         self._fps = fps
         self._config = config
         self._stats = image_stats
-        self._queue: queue.Queue[tuple[int, np.ndarray, bool] | None] = queue.Queue(config.queue_frames)
+        self._queue: queue.Queue[tuple[int, np.ndarray, bool] | None] = queue.Queue(
+            config.queue_frames if queue_frames is None else queue_frames)
+        self._on_done = on_done
         self._error: BaseException | None = None
         self._encoded = 0
         self.max_queue_depth = 0
@@ -170,26 +179,36 @@ class StreamEncoder:
                 item = self._queue.get()
                 if item is None:
                     break
-                if self._error is not None:
-                    continue  # keep draining so finish() never waits on a full queue
                 index, image, bgr = item
-                frame = av.VideoFrame.from_ndarray(image, format="bgr24" if bgr else "rgb24")
-                frame.pts = index
-                for packet in self._stream.encode(frame):
-                    self._container.mux(packet)
-                self._encoded += 1
-                if self._stats is not None and self._stats.wants(index):
-                    self._stats.update(image, bgr=bgr)
+                if self._error is not None:
+                    self._done(index, False)
+                    continue  # keep draining so finish() never waits on a full queue
+                encoded = False
+                try:
+                    frame = av.VideoFrame.from_ndarray(image, format="bgr24" if bgr else "rgb24")
+                    frame.pts = index
+                    for packet in self._stream.encode(frame):
+                        self._container.mux(packet)
+                    self._encoded += 1
+                    if self._stats is not None and self._stats.wants(index):
+                        self._stats.update(image, bgr=bgr)
+                    encoded = True
+                finally:
+                    self._done(index, encoded)
             if self._error is None:
                 for packet in self._stream.encode():
                     self._container.mux(packet)
         except Exception as exc:  # reported through finish()/error, never swallowed
             self._error = exc
-            while self._queue.get() is not None:
-                pass
+            while (item := self._queue.get()) is not None:
+                self._done(item[0], False)
         finally:
             with contextlib.suppress(Exception):
                 self._container.close()
+
+    def _done(self, index: int, encoded: bool) -> None:
+        if self._on_done is not None:
+            self._on_done(index, encoded)
 
     def close_input(self) -> None:
         """No more frames: the thread drains the queue, flushes the encoder and closes the file."""

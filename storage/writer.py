@@ -33,6 +33,7 @@ from storage import layout
 from storage.atomic import dumps_json, make_dirs, replace_json_atomic, sync_new_dirs
 from storage.commit import EpisodeBundle, apply_commit, prepare_commit
 from storage.dataset import DatasetState, info_dict, load_state, read_json
+from storage.encoder_process import EncoderProcess, ProcessStreamEncoder
 from storage.errors import (
     DatasetError,
     DatasetLockedError,
@@ -147,7 +148,7 @@ class _Episode:
     task: str
     metadata: EpisodeMetadata
     staging: Path
-    encoders: dict[str, StreamEncoder]
+    encoders: dict[str, StreamEncoder | ProcessStreamEncoder]
     image_stats: dict[str, ImageStats]
     rowlog: RowLog
     started_s: float
@@ -196,6 +197,7 @@ class DatasetWriter:
         self._lock = threading.Lock()
         self._episode: _Episode | None = None
         self._lock_fd: int | None = None
+        self._encoder_process: EncoderProcess | None = None  # started by the first episode
 
         exists = (self.root / layout.INFO_PATH).is_file()
         if not exists:
@@ -315,6 +317,9 @@ class DatasetWriter:
         """Discard an unsaved episode (if any) and release the dataset."""
         if self._episode is not None:
             self.discard_episode()
+        if self._encoder_process is not None:
+            self._encoder_process.close()
+            self._encoder_process = None
         self._release_lock()
 
     def __enter__(self) -> DatasetWriter:
@@ -362,14 +367,14 @@ class DatasetWriter:
                 (staging / RECORDING).write_bytes(dumps_json(record))
             except OSError as exc:
                 raise storage_error(exc, f"creating {staging}") from exc
-            encoders: dict[str, StreamEncoder] = {}
+            encoders: dict[str, StreamEncoder | ProcessStreamEncoder] = {}
             stats: dict[str, ImageStats] = {}
             try:
                 for key, spec in self._videos.items():
                     h, w = spec.shape[0], spec.shape[1]
                     stats[key] = ImageStats(h, w, self._stats_every)
-                    encoders[key] = StreamEncoder(key, staging / video_staging_name(key), h, w, self.fps,
-                                                  self.video, stats[key])
+                    encoders[key] = self._open_encoder(key, staging / video_staging_name(key), h, w,
+                                                       stats[key])
                 rowlog = RowLog(staging / ROWS, self._features)
             except Exception as exc:
                 for enc in encoders.values():
@@ -382,6 +387,20 @@ class DatasetWriter:
                                      columns={k: [] for k, s in self._features.items() if not s.is_video},
                                      refused_by_stream={k: 0 for k in encoders})
             return index
+
+    def _open_encoder(self, key: str, path: Path, height: int, width: int,
+                      stats: ImageStats) -> StreamEncoder | ProcessStreamEncoder:
+        if not self.video.own_process:
+            return StreamEncoder(key, path, height, width, self.fps, self.video, stats)
+        process = self._encoder_process
+        if process is not None and not process.alive:
+            process.close()
+            process = None
+        if process is None:
+            shapes = {k: s.shape for k, s in self._videos.items()}
+            process = EncoderProcess(shapes, self.video.queue_frames, lock_fd=self._lock_fd)
+            self._encoder_process = process
+        return process.open_stream(key, path, height, width, self.fps, self.video, stats)
 
     def _validate(self, frame: Mapping[str, Any]
                   ) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, bool]]]:
@@ -437,7 +456,9 @@ class DatasetWriter:
                 return FrameResult(False, None, full)
             index = ep.length
             for key, (image, bgr) in images.items():
-                ep.encoders[key].offer(index, image.copy() if self._copy else image, bgr)
+                encoder = ep.encoders[key]
+                copy = self._copy and not getattr(encoder, "copies_input", False)  # a slot is a copy
+                encoder.offer(index, image.copy() if copy else image, bgr)
             for key, value in values.items():
                 ep.columns[key].append(value.copy())
             ep.length += 1
