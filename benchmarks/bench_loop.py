@@ -120,7 +120,8 @@ def percentile(values: np.ndarray, q: float) -> float:
 
 
 def reference_pacer(seconds: float, period_s: float, spin_s: float, realtime: bool,
-                    out: mp.connection.Connection) -> None:
+                    out: mp.connection.Connection, ready: mp.synchronize.Event | None = None,
+                    stop: mp.synchronize.Event | None = None) -> None:
     """Platform reference, run in its own process alongside the loop, half a period out of phase.
 
     The same absolute-deadline sleep+spin wait with no work and no other Python threads: its lateness
@@ -130,8 +131,12 @@ def reference_pacer(seconds: float, period_s: float, spin_s: float, realtime: bo
         with contextlib.suppress(OSError, AttributeError):
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(LoopConfig().realtime_priority))
     lateness = []
+    if ready is not None:
+        ready.set()  # interpreter up: the caller's measurement may start
     t0 = time.monotonic() + period_s / 2
     for k in range(int(seconds / period_s)):
+        if stop is not None and stop.is_set():
+            break
         deadline = t0 + k * period_s
         remaining = deadline - time.monotonic()
         if remaining > spin_s:

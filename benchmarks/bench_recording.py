@@ -169,9 +169,10 @@ def run_ours(seconds: float, root: Path, own_process: bool = True) -> dict:
     probe = LoopProbe()
     ctx = mp.get_context("spawn")
     ref_recv, ref_send = ctx.Pipe(duplex=False)
-    total_s = 2.0 * seconds + 1.0
-    reference = ctx.Process(target=reference_pacer, args=(total_s, LOOP_PERIOD_S, 0.002, True, ref_send),
-                            daemon=True)
+    total_s = 2.0 * seconds + 15.0  # slack: a loaded machine stretches the windows (worker start, save)
+    pacer_ready, pacer_stop = ctx.Event(), ctx.Event()
+    reference = ctx.Process(target=reference_pacer, daemon=True,
+                            args=(total_s, LOOP_PERIOD_S, 0.002, True, ref_send, pacer_ready, pacer_stop))
     reference.start()
     probe.start()
     writer = DatasetWriter(root, station_features(), enums={"reflex.state": reflex_state_names()},
@@ -195,6 +196,7 @@ def run_ours(seconds: float, root: Path, own_process: bool = True) -> dict:
                 add_s.append(time.perf_counter() - a)
         return t0, time.monotonic()
 
+    pacer_ready.wait(60.0)
     time.sleep(0.5)
     before = produce(seconds / 2, False)
     writer.start_episode("benchmark")
@@ -205,9 +207,10 @@ def run_ours(seconds: float, root: Path, own_process: bool = True) -> dict:
     report = writer.save_episode()
     durable_s = time.perf_counter() - stop
     after = produce(seconds / 2, False)
+    pacer_stop.set()
     probe.stop()
     writer.close()
-    lateness = np.array(ref_recv.recv()).reshape(-1, 2) if ref_recv.poll(2.0 * seconds + 30.0) else None
+    lateness = np.array(ref_recv.recv()).reshape(-1, 2) if ref_recv.poll(total_s + 30.0) else None
     reference.join(5.0)
     add = np.asarray(add_s) * 1e3
     size = sum(p.stat().st_size for p in root.rglob("*.mp4"))

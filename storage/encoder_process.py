@@ -40,7 +40,7 @@ import threading
 import time
 import traceback
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from multiprocessing import resource_tracker
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from storage.stats import ImageStats
-from storage.video import StreamEncoder, StreamResult, VideoConfig
+from storage.video import StreamEncoder, StreamResult, VideoConfig, lower_thread_priority
 
 ANSWER_TIMEOUT_S = 60.0
 """How long a request (open, close, abort) waits for the worker; closing waits for the encoder to
@@ -83,7 +83,8 @@ def _attach(name: str) -> SharedMemory:
 
 
 def _worker_main(conn: Connection, parent_pid: int, held_lock: int | None) -> None:
-    rings, counters_name, slots = conn.recv()
+    rings, counters_name, slots, nice = conn.recv()
+    lower_thread_priority(nice)  # the hand-off thread too: the recorder's loop wins the CPU
     blocks = {r.key: _attach(r.shm_name) for r in rings}
     counter_block = _attach(counters_name)
     counters = np.ndarray((2, len(rings)), dtype=np.int64, buffer=counter_block.buf)  # done, failed
@@ -141,6 +142,8 @@ def _worker_main(conn: Connection, parent_pid: int, held_lock: int | None) -> No
                 try:
                     counters[:, row[key]] = 0
                     stats[key] = ImageStats(height, width, stats_every) if stats_every else None
+                    # Threads inherit this thread's (already lowered) priority: add nothing more.
+                    config = replace(config, nice=max(0, config.nice - nice))
                     encoders[key] = StreamEncoder(key, Path(path), height, width, fps, config, stats[key],
                                                   queue_frames=slots + 1, on_done=done_of[key])
                     send(("opened", key, None))
@@ -190,7 +193,9 @@ class EncoderProcess:
     """One encoder worker process for the video streams ``shapes`` (key -> (H, W, 3))."""
 
     def __init__(self, shapes: Mapping[str, tuple[int, ...]], slots: int, *, lock_fd: int | None = None,
-                 start_timeout_s: float = START_TIMEOUT_S) -> None:
+                 nice: int = 0, start_timeout_s: float = START_TIMEOUT_S) -> None:
+        """``nice``: added to the worker's hand-off thread's nice value (the encoder threads add the
+        stream's ``VideoConfig.nice`` on top)."""
         if slots < 1:
             raise ValueError("an encoder process needs at least one slot per stream")
         self.slots = slots
@@ -229,7 +234,7 @@ class EncoderProcess:
                 p for p in (root, os.environ.get("PYTHONPATH", "")) if p)}
             self._process = subprocess.Popen(command, pass_fds=fds, env=env, stdin=subprocess.DEVNULL)
             child.close()
-            self._send((rings, self._counter_block.name, slots))
+            self._send((rings, self._counter_block.name, slots, nice))
         except BaseException:
             self.close()
             raise

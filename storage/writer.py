@@ -215,6 +215,11 @@ class DatasetWriter:
             raise
         self._features = self._state.features
         self._videos = {k: s for k, s in self._features.items() if s.is_video}
+        if self._videos and self.video.own_process:
+            # Start the encoder worker now, in the background (it boots while the caller prepares),
+            # so the first episode does not wait for an interpreter start-up.
+            with contextlib.suppress(Exception):  # start_episode retries, and reports a failure
+                self._encoder_process = self._new_encoder_process()
         self._host_key = HOST_TIME_KEY if HOST_TIME_KEY in self._features else None
         timing = [s.seq_key for s in self._videos.values()] + [s.time_key for s in self._videos.values()]
         self._from_frame = {k for k in timing if k}
@@ -397,10 +402,12 @@ class DatasetWriter:
             process.close()
             process = None
         if process is None:
-            shapes = {k: s.shape for k, s in self._videos.items()}
-            process = EncoderProcess(shapes, self.video.queue_frames, lock_fd=self._lock_fd)
-            self._encoder_process = process
+            process = self._encoder_process = self._new_encoder_process()
         return process.open_stream(key, path, height, width, self.fps, self.video, stats)
+
+    def _new_encoder_process(self) -> EncoderProcess:
+        shapes = {k: s.shape for k, s in self._videos.items()}
+        return EncoderProcess(shapes, self.video.queue_frames, lock_fd=self._lock_fd, nice=self.video.nice)
 
     def _validate(self, frame: Mapping[str, Any]
                   ) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, bool]]]:
