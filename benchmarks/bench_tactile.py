@@ -1,13 +1,18 @@
 """Per-step cost and accuracy of the two-sensor tactile pipeline, against its pre-#19 self and Farneback.
 
 Both sensors are rendered with a moving, pressing and shearing contact, calibrated, and processed
-step by step (both sensors per step) for a fixed wall-clock time per configuration, at 320x240 and
-640x480. Rows (ms per step for TWO sensors, median and p99):
+step by step (both sensors per step), at 320x240 and 640x480. The configurations run interleaved
+(one step of each in turn, ``--seconds`` per configuration in total), so on a shared machine each
+sees the same load and their ratios stay meaningful. Rows (ms per step for TWO sensors, median and p99):
 
-* ``before #19: dis``   the pipeline as it was before issue #19 (``tactile_before_19``), through
-  ``DualTactileProcessor`` (left and right concurrently): the in-run baseline every ratio refers to;
-* ``lk (deployed)``     today's default (Lucas-Kanade points), concurrently and sequentially;
-* ``farneback``         dense Farneback flow (the reference method) with today's preprocessing.
+* ``before #19: dis``   the pipeline as it was before issue #19 (``tactile_before_19``): the in-run
+  baseline every ratio refers to;
+* ``lk (deployed)``     today's default (Lucas-Kanade points);
+* ``farneback``         dense Farneback flow (the reference method) with today's preprocessing;
+
+each ``(parallel)``: through ``DualTactileProcessor`` (right side on a helper thread), and
+``(sequential)``: both sides on one thread (the compute of a step without the thread hand-off, which
+on a loaded machine costs more than a side's processing). Ratios compare rows of the same mode.
 
 Accuracy, on the same renderer with its ground truth, for the old and the new pipeline (and
 Farneback): the shear error against the rendered shear over the moving-contact sequence (mean and p95
@@ -149,19 +154,6 @@ def render_sequences(height: int, width: int) -> Sequences:
     return Sequences(calibration, moving, slipping, truth[0], truth[1], 1e3 * float(np.median(render_s)))
 
 
-def time_steps(step: Callable[[int], object], seconds: float) -> tuple[float, float, int]:
-    durations = []
-    deadline = time.perf_counter() + seconds
-    k = 0
-    while time.perf_counter() < deadline or k < 20:
-        start = time.perf_counter()
-        step(k)
-        durations.append(time.perf_counter() - start)
-        k += 1
-    ms = 1e3 * np.asarray(durations)
-    return float(np.median(ms)), float(np.percentile(ms, 99)), len(durations)
-
-
 def accuracy(name: str, make: Processor, config: TactileConfig, calibration: SensorCalibration,
              seqs: Sequences) -> Accuracy:
     """Left sensor: shear error on the moving sequence, slip events on both sequences."""
@@ -181,35 +173,61 @@ def accuracy(name: str, make: Processor, config: TactileConfig, calibration: Sen
                     len(slips - set(SLIP_FRAMES)))
 
 
+def time_interleaved(steps: dict[str, Callable[[int], object]], seconds: float) -> list[Timing]:
+    """Run the steps round-robin (one step of each per round) for ``seconds`` per step in total, so
+    every configuration sees the same moments of a shared machine's load."""
+    durations: dict[str, list[float]] = {label: [] for label in steps}
+    deadline = time.perf_counter() + seconds * len(steps)
+    k = 0
+    while time.perf_counter() < deadline or k < 20:
+        for label, step in steps.items():
+            start = time.perf_counter()
+            step(k)
+            durations[label].append(time.perf_counter() - start)
+        k += 1
+    out = []
+    for label, values in durations.items():
+        ms = 1e3 * np.asarray(values)
+        out.append(Timing(label, float(np.median(ms)), float(np.percentile(ms, 99)), len(values)))
+    return out
+
+
 def bench_size(height: int, width: int, seconds: float,
                full_frame_flow: bool = False) -> tuple[list[Timing], list[Accuracy], float]:
     seqs = render_sequences(height, width)
     base = TactileConfig(flow_roi=not full_frame_flow)
     left_frames, right_frames = seqs.moving
-    timings: list[Timing] = []
     accuracies: list[Accuracy] = []
-    for name, (make, method) in PIPELINES.items():
-        config = replace(base, flow=method)
-        # Calibration measures the shear noise with the pipeline's own flow (the slip threshold).
-        calibrations = [calibrate(frames, config, side)
-                        for frames, side in zip(seqs.calibration, ("left", "right"), strict=True)]
-        accuracies.append(accuracy(name, make, config, calibrations[0], seqs))
-        with DualTactileProcessor(make(calibrations[0], config), make(calibrations[1], config)) as dual:
-            def step(k: int, dual: DualTactileProcessor = dual) -> object:
+    steps: dict[str, Callable[[int], object]] = {}
+    duals: list[DualTactileProcessor] = []
+    try:
+        for name, (make, method) in PIPELINES.items():
+            config = replace(base, flow=method)
+            # Calibration measures the shear noise with the pipeline's own flow (the slip threshold).
+            calibrations = [calibrate(frames, config, side)
+                            for frames, side in zip(seqs.calibration, ("left", "right"), strict=True)]
+            accuracies.append(accuracy(name, make, config, calibrations[0], seqs))
+            dual = DualTactileProcessor(make(calibrations[0], config), make(calibrations[1], config))
+            duals.append(dual)
+
+            def parallel(k: int, dual: DualTactileProcessor = dual) -> object:
                 i = k % SEQUENCE_FRAMES
                 return dual.process(left_frames[i], right_frames[i])
 
-            timings.append(Timing(f"{name} (parallel)", *time_steps(step, seconds)))
-        if method is FlowMethod.LK:
+            steps[f"{name} (parallel)"] = parallel
             left, right = (make(c, config) for c in calibrations)
 
             def sequential(k: int, left: TactileProcessor = left, right: TactileProcessor = right) -> object:
                 i = k % SEQUENCE_FRAMES
                 return left.process(left_frames[i]), right.process(right_frames[i])
 
-            timings.append(Timing(f"{name} (sequential)", *time_steps(sequential, seconds)))
-    before = timings[0].median_ms
-    timings = [replace(t, ratio_to_before=t.median_ms / before) for t in timings]
+            steps[f"{name} (sequential)"] = sequential
+        timings = time_interleaved(steps, seconds)
+    finally:
+        for dual in duals:
+            dual.close()
+    before = {t.label.rsplit(" ", 1)[1]: t.median_ms for t in timings if t.label.startswith("before")}
+    timings = [replace(t, ratio_to_before=t.median_ms / before[t.label.rsplit(" ", 1)[1]]) for t in timings]
     return timings, accuracies, seqs.render_ms
 
 
@@ -246,11 +264,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{size:>8} {t.label:<28} {t.median_ms:8.2f} {t.p99_ms:8.2f} {t.steps:6d} "
                   f"{t.ratio_to_before:9.2f}x")
         print(f"{size:>8} {'render (one frame)':<28} {render_ms:8.2f}")
-        new = _row(timings, "lk (deployed) (parallel)")
-        farneback = _row(timings, "farneback (parallel)")
-        speedup = 1.0 / new.ratio_to_before
-        fb_ratio = farneback.median_ms / new.median_ms
-        print(f"{size:>8} speed-up over before #19: {speedup:.2f}x; farneback / deployed: {fb_ratio:.1f}x")
+        modes = {}
+        for mode in ("parallel", "sequential"):
+            new = _row(timings, f"lk (deployed) ({mode})")
+            farneback = _row(timings, f"farneback ({mode})")
+            modes[mode] = (new, 1.0 / new.ratio_to_before, farneback.median_ms / new.median_ms)
+            print(f"{size:>8} {mode}: speed-up over before #19 {modes[mode][1]:.2f}x, "
+                  f"farneback / deployed {modes[mode][2]:.1f}x")
         print(f"{size:>8} {'accuracy':<28} {'err mean':>9} {'err p95':>8} {'gain':>6} {'slip thr':>9} "
               f"{'moving':>7} {'hits':>6} {'false':>6}")
         for a in accuracies:
@@ -259,12 +279,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"{a.slip_hits:3d}/{a.slip_jumps:<2d} {a.slip_false_alarms:6d}")
         result["sizes"][size] = {  # type: ignore[index]
             "timings": [asdict(t) for t in timings], "accuracy": [asdict(a) for a in accuracies],
-            "render_ms": render_ms, "speedup_over_before": speedup, "farneback_over_deployed": fb_ratio}
+            "render_ms": render_ms, "speedup_over_before": modes["parallel"][1],
+            "farneback_over_deployed": modes["parallel"][2],
+            "speedup_over_before_sequential": modes["sequential"][1],
+            "farneback_over_deployed_sequential": modes["sequential"][2]}
         before_acc, new_acc = accuracies[0], accuracies[1]
         limit = TARGET_SMALL_MS if width == 320 else TARGET_LARGE_MS
-        targets[f"{size}_median_le_{limit:g}ms"] = new.median_ms <= limit
-        if width == 320:
-            targets[f"{size}_farneback_ge_{TARGET_FARNEBACK_RATIO:g}x"] = fb_ratio >= TARGET_FARNEBACK_RATIO
+        for mode, (new, _speedup, fb_ratio) in modes.items():
+            targets[f"{size}_median_le_{limit:g}ms_{mode}"] = new.median_ms <= limit
+            if width == 320:
+                targets[f"{size}_farneback_ge_{TARGET_FARNEBACK_RATIO:g}x_{mode}"] = \
+                    fb_ratio >= TARGET_FARNEBACK_RATIO
         targets[f"{size}_shear_error_not_worse"] = (new_acc.shear_error_mean_px
                                                     <= before_acc.shear_error_mean_px * 1.05)
         targets[f"{size}_slip_not_worse"] = (new_acc.slip_hits >= before_acc.slip_hits

@@ -71,10 +71,11 @@ def _tactile(data: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for size, block in data.get("sizes", {}).items():
         rows = {t["label"]: t for t in block["timings"]}
-        deployed = rows.get("lk (deployed) (parallel)", {})
-        out[f"{size} deployed median ms"] = round(deployed.get("median_ms", float("nan")), 2)
-        out[f"{size} speed-up over before #19"] = round(block["speedup_over_before"], 2)
-        out[f"{size} farneback / deployed"] = round(block["farneback_over_deployed"], 1)
+        for mode, suffix in (("parallel", ""), ("sequential", "_sequential")):
+            deployed = rows.get(f"lk (deployed) ({mode})", {})
+            out[f"{size} {mode} deployed median ms"] = round(deployed.get("median_ms", float("nan")), 2)
+            out[f"{size} {mode} speed-up over before #19"] = round(block[f"speedup_over_before{suffix}"], 2)
+            out[f"{size} {mode} farneback / deployed"] = round(block[f"farneback_over_deployed{suffix}"], 1)
         acc = {a["pipeline"]: a for a in block["accuracy"]}
         for name in ("before #19: dis", "lk (deployed)"):
             if name in acc:
