@@ -11,8 +11,8 @@ machines or days can be read as ratios (see benchmarks/README.md).
         [--timeout-s 900]
 
 Writes ``OUT/summary.json``, ``OUT/summary.md`` and each benchmark's full output ``OUT/NAME.log``
-(and ``OUT/NAME.json`` where it writes one). Exit status 0 when every benchmark ran (targets missed
-are reported, not failures), 1 when any failed to run.
+(and ``OUT/NAME.json`` where it writes one). Exit status 1 when a benchmark failed or timed out, else
+0 (missed targets are figures, not failures; a script not in this tree is listed as missing).
 """
 
 from __future__ import annotations
@@ -199,8 +199,10 @@ def markdown(summary: dict[str, Any]) -> str:
         ref = "" if o["machine_reference_ms"] is None else f"{o['machine_reference_ms']:.1f}"
         lines.append(f"| {o['name']} | {o['status']} | {o['wall_s']:.0f} | {ref} | "
                      f"{figures.replace('|', '/')} |")
-    failed = [o["name"] for o in summary["benchmarks"] if not o["status"].startswith("ok")]
-    lines += ["", f"Did not run to completion: {', '.join(failed) if failed else 'none'}.", ""]
+    failed = [o["name"] for o in summary["benchmarks"] if o["status"] in ("failed", "timeout")]
+    missing = [o["name"] for o in summary["benchmarks"] if o["status"] == "missing"]
+    lines += ["", f"Failed or timed out: {', '.join(failed) if failed else 'none'}.",
+              f"Not in this tree: {', '.join(missing) if missing else 'none'}.", ""]
     return "\n".join(lines)
 
 
@@ -232,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     (out_dir / "summary.md").write_text(markdown(summary))
     print(f"[run_all] summary: {out_dir / 'summary.json'} and {out_dir / 'summary.md'}")
-    return 0 if all(o.status.startswith("ok") for o in outcomes) else 1
+    return 1 if any(o.status in ("failed", "timeout") for o in outcomes) else 0
 
 
 if __name__ == "__main__":
