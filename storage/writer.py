@@ -8,6 +8,10 @@ False, and the refusal is counted per stream and reported in the episode report 
 record. Camera sequence numbers and host times are stored per frame, so camera-side drops and
 repeats are reported too.
 
+Encoders: by default they run in the writer's encoder process (``storage.encoder_process``, started
+with the writer; the queue is its shared-memory slots); ``VideoConfig.own_process=False`` keeps them
+on threads of this process.
+
 Saving: encoders are drained and closed, then ``storage.commit`` writes the final files into staging
 and links them into the live layout, replacing info.json last. When ``save_episode`` returns the
 episode is durable; nothing saved before is rewritten. A kill -9 at any moment leaves every saved
@@ -197,7 +201,7 @@ class DatasetWriter:
         self._lock = threading.Lock()
         self._episode: _Episode | None = None
         self._lock_fd: int | None = None
-        self._encoder_process: EncoderProcess | None = None  # started by the first episode
+        self._encoder_process: EncoderProcess | None = None  # own_process: started with the writer
 
         exists = (self.root / layout.INFO_PATH).is_file()
         if not exists:

@@ -8,7 +8,7 @@ from controller.tactile.acquisition import (
     calibrate_from_source,
 )
 from controller.tactile.calibration import CalibrationError, SensorCalibration, calibrate, noise_stats
-from controller.tactile.config import DisPreset, FarnebackParams, FlowMethod, TactileConfig
+from controller.tactile.config import DisPreset, FarnebackParams, FlowMethod, LucasKanadeParams, TactileConfig
 from controller.tactile.metrics import FN_SCALE, TactileProcessor, color_difference
 
 __all__ = [
@@ -20,6 +20,7 @@ __all__ = [
     "FarnebackParams",
     "FlowMethod",
     "FrameSource",
+    "LucasKanadeParams",
     "SensorCalibration",
     "SensorWorker",
     "TactileConfig",
