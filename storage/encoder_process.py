@@ -9,9 +9,11 @@ keeps only the frame hand-off:
 
 * each video stream has a ring of ``slots`` image buffers in shared memory (``VideoConfig.queue_frames``
   of them: the same bound as the in-process queue); ``offer`` copies the image into the next slot
-  (the one copy the writer made anyway) and sends ``(key, index, slot, bgr)`` (~60 bytes) down a
-  pipe; it never waits: a stream whose slots are all in flight refuses, and the writer refuses the
-  whole frame, counted, exactly as with a full in-process queue;
+  (the one copy the writer made anyway), writes the frame index into that slot's entry of a shared
+  table and then advances the stream's ``offered`` counter; no message, no system call, so it never
+  waits (a pipe could fill while the worker is starved of CPU): a stream whose slots are all in
+  flight refuses, and the writer refuses the whole frame, counted, as with a full in-process queue;
+  the worker looks for new frames every few milliseconds;
 * the worker hands a slot back by advancing that stream's ``done`` counter in shared memory once the
   frame is encoded (and sampled for the image statistics), so ``has_room`` / ``queue_depth`` are two
   memory reads, no message and no lock;
@@ -58,6 +60,12 @@ drain its queue, at most ``slots`` frames."""
 START_TIMEOUT_S = 120.0
 """The first answer also waits for the worker process to start (a loaded 2-core machine)."""
 _PARENT_CHECK_S = 0.5
+_POLL_S = 0.004
+"""How often the worker looks for newly offered frames (a fraction of a 30 fps frame period)."""
+# Rows of the counter block, one column per stream. DONE and FAILED are written by the worker's
+# encoder threads, OFFERED and the slot table by the recorder: each value has a single writer.
+_DONE, _FAILED, _OFFERED = 0, 1, 2
+_ROWS = 3
 
 
 class EncoderProcessError(RuntimeError):
@@ -87,7 +95,9 @@ def _worker_main(conn: Connection, parent_pid: int, held_lock: int | None) -> No
     lower_thread_priority(nice)  # the hand-off thread too: the recorder's loop wins the CPU
     blocks = {r.key: _attach(r.shm_name) for r in rings}
     counter_block = _attach(counters_name)
-    counters = np.ndarray((2, len(rings)), dtype=np.int64, buffer=counter_block.buf)  # done, failed
+    counters = np.ndarray((_ROWS, len(rings)), dtype=np.int64, buffer=counter_block.buf)
+    table = np.ndarray((len(rings), slots, 2), dtype=np.int64, buffer=counter_block.buf,
+                       offset=_ROWS * len(rings) * 8)  # per slot: frame index, bgr
     images = {r.key: np.ndarray((slots, *r.shape), dtype=np.uint8, buffer=blocks[r.key].buf) for r in rings}
     row = {r.key: r.index for r in rings}
     encoders: dict[str, StreamEncoder] = {}
@@ -103,12 +113,25 @@ def _worker_main(conn: Connection, parent_pid: int, held_lock: int | None) -> No
 
         def done(_index: int, encoded: bool) -> None:
             if not encoded:
-                counters[1, r] = 1
-            counters[0, r] += 1  # one writer per counter: this stream's encoder thread
+                counters[_FAILED, r] = 1
+            counters[_DONE, r] += 1  # one writer per counter: this stream's encoder thread
 
         return done
 
     done_of = {r.key: on_done(r.key) for r in rings}
+    taken = dict.fromkeys(row, 0)
+
+    def take_offered(key: str, upto: int | None = None) -> None:
+        """Queue the frames the recorder has offered on ``key`` since the last look."""
+        r = row[key]
+        offered = int(counters[_OFFERED, r]) if upto is None else upto
+        encoder = encoders.get(key)
+        while taken[key] < offered:
+            slot = taken[key] % slots
+            index, bgr = int(table[r, slot, 0]), bool(table[r, slot, 1])
+            taken[key] += 1
+            if encoder is None or not encoder.offer(index, images[key][slot], bgr):
+                done_of[key](index, False)  # hand the slot back; the failure shows at close
 
     def close_and_answer(key: str, encoder: StreamEncoder, abort: bool) -> None:
         if abort:
@@ -123,24 +146,27 @@ def _worker_main(conn: Connection, parent_pid: int, held_lock: int | None) -> No
         send(("closed", key, (result.frames, result.max_queue_depth, result.error, os_error, hist)))
 
     try:
+        last_check = time.monotonic()
         while True:
-            if not conn.poll(_PARENT_CHECK_S):
-                if not _alive(parent_pid):
-                    os._exit(0)
+            # Frames arrive through shared memory (no message, so the recorder never blocks on a
+            # full pipe); requests through the pipe.
+            for key in encoders:
+                take_offered(key)
+            if not conn.poll(_POLL_S):
+                if time.monotonic() - last_check > _PARENT_CHECK_S:
+                    last_check = time.monotonic()
+                    if not _alive(parent_pid):
+                        os._exit(0)
                 continue
             message = conn.recv()
             if message is None:
                 break
             kind, key, *rest = message
-            if kind == "frame":
-                index, slot, bgr = rest
-                encoder = encoders.get(key)
-                if encoder is None or not encoder.offer(index, images[key][slot], bgr):
-                    done_of[key](index, False)  # hand the slot back; the failure shows at close
-            elif kind == "open":
+            if kind == "open":
                 path, height, width, fps, config, stats_every = rest
                 try:
-                    counters[:, row[key]] = 0
+                    counters[_DONE, row[key]] = counters[_FAILED, row[key]] = 0
+                    taken[key] = 0
                     stats[key] = ImageStats(height, width, stats_every) if stats_every else None
                     # Threads inherit this thread's (already lowered) priority: add nothing more.
                     config = replace(config, nice=max(0, config.nice - nice))
@@ -150,6 +176,8 @@ def _worker_main(conn: Connection, parent_pid: int, held_lock: int | None) -> No
                 except Exception as exc:
                     send(("opened", key, f"{type(exc).__name__}: {exc}"))
             elif kind in ("close", "abort"):
+                if kind == "close" and key in encoders:
+                    take_offered(key, upto=rest[0])  # every frame offered before the close
                 encoder = encoders.pop(key, None)
                 if encoder is None:
                     send(("closed" if kind == "close" else "aborted", key, "not open"))
@@ -210,9 +238,11 @@ class EncoderProcess:
         self._start_timeout_s = start_timeout_s
         self._process: subprocess.Popen[bytes] | None = None
         self._conn: Connection | None = None
-        counters_size = max(8, 2 * 8 * len(shapes))
-        self._counter_block = SharedMemory(create=True, size=counters_size)
-        self.counters = np.ndarray((2, len(shapes)), dtype=np.int64, buffer=self._counter_block.buf)
+        n = len(shapes)
+        self._counter_block = SharedMemory(create=True, size=max(8, (_ROWS * n + 2 * n * slots) * 8))
+        self.counters = np.ndarray((_ROWS, n), dtype=np.int64, buffer=self._counter_block.buf)
+        self.table = np.ndarray((n, slots, 2), dtype=np.int64, buffer=self._counter_block.buf,
+                                offset=_ROWS * n * 8)
         self.counters[:] = 0
         try:
             rings = []
@@ -291,6 +321,7 @@ class EncoderProcess:
         if key not in self._row:
             raise KeyError(f"no slots for stream {key!r}")
         stats_every = image_stats.sample_every if image_stats is not None else 0
+        self.counters[_OFFERED, self._row[key]] = 0
         self._send(("open", key, str(path), height, width, fps, config, stats_every))
         error = self._answer("opened", key)
         if error is not None:
@@ -314,7 +345,8 @@ class EncoderProcess:
         if self._conn is not None:
             self._conn.close()
         self.images.clear()
-        self.counters = np.zeros((2, 0), dtype=np.int64)
+        self.counters = np.zeros((_ROWS, 0), dtype=np.int64)
+        self.table = np.zeros((0, 1, 2), dtype=np.int64)
         for block in (*self._blocks.values(), self._counter_block):
             with contextlib.suppress(Exception):
                 block.close()
@@ -351,11 +383,11 @@ class ProcessStreamEncoder:
         self._error: str | None = None  # this side's: the pipe or the process failed
 
     def _done(self) -> int:
-        return int(self._process.counters[0, self._row])
+        return int(self._process.counters[_DONE, self._row])
 
     @property
     def error(self) -> str | None:
-        if self._error is None and self._process.counters.size and self._process.counters[1, self._row]:
+        if self._error is None and self._process.counters.size and self._process.counters[_FAILED, self._row]:
             return "the encoder failed (its error is reported when the stream is closed)"
         return self._error
 
@@ -363,7 +395,7 @@ class ProcessStreamEncoder:
         return self._offered - self._done() if self._process.counters.size else 0
 
     def has_room(self) -> bool:
-        if self._finished or self.error is not None:
+        if self._finished or self.error is not None or not self._process.counters.size:
             return False
         if self.queue_depth() < self._slots:
             return True
@@ -376,14 +408,11 @@ class ProcessStreamEncoder:
             self.refused += 1
             return False
         slot = self._offered % self._slots
-        self._process.images[self.key][slot] = image
-        try:
-            self._process._send(("frame", self.key, index, slot, bgr))
-        except EncoderProcessError as exc:
-            self._error = str(exc)
-            self.refused += 1
-            return False
+        process = self._process
+        process.images[self.key][slot] = image
+        process.table[self._row, slot] = (index, int(bgr))
         self._offered += 1
+        process.counters[_OFFERED, self._row] = self._offered  # last: publishes the slot (x86 TSO)
         self.max_queue_depth = max(self.max_queue_depth, self.queue_depth())
         return True
 
@@ -392,7 +421,7 @@ class ProcessStreamEncoder:
         if not self._finished:
             self._finished = True
             try:
-                self._process._send(("close", self.key))
+                self._process._send(("close", self.key, self._offered))
             except EncoderProcessError as exc:
                 self._error = str(exc)
 
