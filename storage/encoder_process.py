@@ -60,8 +60,9 @@ drain its queue, at most ``slots`` frames."""
 START_TIMEOUT_S = 120.0
 """The first answer also waits for the worker process to start (a loaded 2-core machine)."""
 _PARENT_CHECK_S = 0.5
-_POLL_S = 0.004
-"""How often the worker looks for newly offered frames (a fraction of a 30 fps frame period)."""
+_POLL_S = 0.02
+"""How often the worker looks for newly offered frames: well inside the slots' buffer (60 frames = 2 s at
+30 fps), and rarely enough that its wake-ups seldom preempt the recorder's threads."""
 # Rows of the counter block, one column per stream. DONE and FAILED are written by the worker's
 # encoder threads, OFFERED and the slot table by the recorder: each value has a single writer.
 _DONE, _FAILED, _OFFERED = 0, 1, 2
