@@ -17,7 +17,12 @@ Measured 2026-12-13 on the 2-core VM (60 s), encoders still on threads of the lo
 recording / alone: 9 of 749, 55 of 1497, 16 of 746; the platform reference in the same windows: 23,
 47, 40 deadlines late. Since #19 the encoders run in their own process (``storage.encoder_process``,
 ``VideoConfig.own_process``); ``--compare-in-process`` records a second time with the encoders on
-threads of this process, in the same run, as the baseline for the loop's late ticks.
+threads of this process, in the same run, as the baseline for the loop's late ticks. Measured
+2026-12-17 (15 s, machine reference 33.7 ms, a quiet moment of the shared VM): 0 of 450 refused,
+stop → durable 0.24 s (lerobot 132x longer); loop late ticks alone / recording / alone 1 of 187,
+1 of 374, 0 of 187 (in-process encoders: 0, 1 of 374, 0). Under heavy load from other users
+(machine reference 340-750 ms) both arrangements showed 5-18x more late ticks per tick while
+recording, in either order from run to run: that comparison needs a quiet machine.
 
 Every run prints the machine reference (``machine_reference.py``) first and the ratios: late ticks
 while recording over late ticks alone (loop and bare pacer), and lerobot's stop-to-durable over ours.

@@ -25,6 +25,13 @@ slower, 640x480 <= 6 ms; shear error and slip events not worse than before. Abso
 depend on the machine and its load (a shared 2-core VM varies several-fold): read the ratios to the
 in-run baseline and the machine reference printed first (benchmarks/README.md).
 
+Measured 2026-12-17 (2 s per row, machine reference 25.8 ms, a quiet moment of the shared 2-core VM),
+ms per step for two sensors, parallel / sequential: 320x240 before #19 3.11 / 2.82, deployed 1.81 /
+1.30 (1.7x / 2.2x faster), Farneback 7.01 / 7.17 (3.9x / 5.5x the deployed); 640x480 before 8.86 /
+8.93, deployed 3.38 / 2.82, Farneback 22.0 / 24.2 (6.5x / 8.6x). Shear error (mean |e|) 0.104 ->
+0.030 px at 320x240, 0.048 -> 0.024 px at 640x480; slip events: 3 of 3 jumps, no false alarm,
+before and after.
+
     python benchmarks/bench_tactile.py --seconds 3 --cv-threads 1 [--json out.json]
 """
 
