@@ -384,6 +384,9 @@ class GripperGuard:
         self.held = 0
         """Commands raised to the last position (or not sent) because of an active fault."""
         self.refused = 0
+        self.frozen = False
+        """Set while the live station is disarmed: nothing moves the gripper then (commands not sent)."""
+        self.frozen_held = 0
 
     def read(self) -> GripperState:
         try:
@@ -395,6 +398,9 @@ class GripperGuard:
         return self._last
 
     def send(self, cmd: GripperCommand) -> None:
+        if self.frozen:
+            self.frozen_held += 1
+            return
         faults = self._devices.faults.active()
         position = cmd.position_mm
         if faults and self.last_sent_mm is not None and position < self.last_sent_mm:

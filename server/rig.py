@@ -83,6 +83,7 @@ class _Rig:
         self.driver = RealtimeDriver(st.sim, rate=cfg.sim_rate) if st.sim is not None else None
         rate = cfg.sim_rate if st.sim is not None else 1.0
         self.gripper = GripperGuard(st, initial)
+        self.gripper.frozen = True  # a scene starts disarmed; StationRuntime lifts this on arm
         self._rearm = False
         self._on_tick = on_tick
         fresh = self.pipeline.fresh_provider(st.clock, 0.5 * cfg.reflex.stale_after_s)

@@ -87,7 +87,7 @@ class StationRuntime(RecordingMixin):
         self._rig: _Rig | None = None
         self._generation = 0
         self._mode = ControlMode.REFLEX
-        self._armed = False
+        self._armed_flag = False
         self._estopped = False
         self._scripted: ScriptedOperator | None = None
         self._scripted_record = False
@@ -115,6 +115,19 @@ class StationRuntime(RecordingMixin):
         self._last_session: dict[str, Any] | None = None
 
     # --- lifecycle ----------------------------------------------------------------------------------
+
+    @property
+    def _armed(self) -> bool:
+        return self._armed_flag
+
+    @_armed.setter
+    def _armed(self, armed: bool) -> None:
+        # Disarmed, the reflex's gripper commands are held too (GripperGuard.frozen): only an armed,
+        # authenticated operator's station moves anything.
+        self._armed_flag = armed
+        rig = self._rig
+        if rig is not None:
+            rig.gripper.frozen = not armed
 
     @property
     def dataset_root(self) -> Path:

@@ -6,7 +6,6 @@ import math
 import time
 
 import pytest
-from fastapi.testclient import TestClient
 
 from controller.assembly import GripperGuard, build_devices, guarded_tactile
 from controller.config_loader import from_mapping
@@ -18,6 +17,7 @@ from controller.station_config import StationConfig
 from controller.types import GripperCommand, SideMetrics, TactileMetrics
 from server.app import ServerSettings, create_app
 from server.runtime import RuntimeConfig
+from server.testing import add_user, loopback_client
 
 
 def _good_metrics(t_s: float) -> TactileMetrics:
@@ -95,7 +95,7 @@ def test_config_refuses_mixed_tactile_backends_and_missing_paths():
 
 def test_reconnect_endpoint_and_device_status(tmp_path):
     app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=tmp_path)))
-    with TestClient(app) as client:
+    with loopback_client(app, headers=add_user(tmp_path, "op", "operator", "admin")) as client:
         status = client.get("/api/status").json()
         follower = status["devices"]["follower"]
         assert follower["backend"] == "sim" and follower["fault"] is None and follower["connected"]

@@ -13,6 +13,7 @@ from fastapi.testclient import TestClient
 
 from server.app import ServerSettings, create_app
 from server.runtime import RuntimeConfig
+from server.testing import add_user, loopback_client
 
 BODY = {"arbiter": True, "schedule": "act", "g_close_mm": 60.0, "g_open_mm": 66.0}
 
@@ -31,7 +32,7 @@ def wait_for(predicate, timeout_s: float = 90.0, interval_s: float = 0.1):
 def client(tmp_path_factory: pytest.TempPathFactory):
     data = tmp_path_factory.mktemp("station")
     app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=data)))
-    with TestClient(app) as c:
+    with loopback_client(app, headers=add_user(data, "op", "operator", "admin")) as c:
         seed = c.get("/api/status").json()["scene"]["seed"]
         assert c.post("/api/sim/scripted", json={"record": True}).status_code == 200
         wait_for(lambda: c.get("/api/status").json()["episodes_saved"] == 1)

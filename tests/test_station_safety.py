@@ -13,12 +13,14 @@ from fastapi.testclient import TestClient
 
 from server.app import ServerSettings, create_app
 from server.runtime import RuntimeConfig
+from server.testing import add_user, loopback_client
 
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory):
-    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=tmp_path_factory.mktemp("safety"))))
-    with TestClient(app) as c:
+    data = tmp_path_factory.mktemp("safety")
+    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=data)))
+    with loopback_client(app, headers=add_user(data, "op", "operator", "admin")) as c:
         yield c
 
 
@@ -82,18 +84,43 @@ def test_leader_and_gripper_buttons_refuse_while_estopped(estopped: TestClient) 
 
 def test_teleop_and_reflex_do_not_move_the_arm_while_estopped(estopped: TestClient) -> None:
     # Move the virtual leader behind the API's back: the teleop thread must still not follow it, and
-    # the reflex loop's gripper commands are refused by the latched follower.
+    # the reflex loop's gripper commands are held (the station is not armed) or refused by the
+    # latched follower.
     rt = estopped.app.state.runtime
     rig = rt._rig
     before, opening = _joints(estopped), estopped.get("/api/sim/pose").json()["opening_mm"]
-    refused = rig.actuation_refused
+    refused = rig.actuation_refused + rig.gripper.frozen_held
     leader = rig.station.leader.read_state()
     rig.station.leader.set_pose([v + 0.3 for v in leader.joints_rad], 0.0)  # far away, gripper shut
     time.sleep(1.0)
     pose = estopped.get("/api/sim/pose").json()
     assert pose["joints_rad"] == before
     assert abs(pose["opening_mm"] - opening) < 0.5
-    assert rig.actuation_refused > refused
+    assert rig.actuation_refused + rig.gripper.frozen_held > refused
+
+
+def test_nothing_moves_while_disarmed_not_even_the_gripper(client: TestClient) -> None:
+    # Disarmed (not e-stopped): a leader closed behind the API's back moves neither the arm nor the
+    # gripper; the reflex loop keeps running and its commands are held until an operator arms.
+    assert client.post("/api/session/disarm").status_code == 200
+    rt = client.app.state.runtime
+    rig = rt._rig
+    assert rig.gripper.frozen
+    before, opening = _joints(client), client.get("/api/sim/pose").json()["opening_mm"]
+    held = rig.gripper.frozen_held
+    leader = rig.station.leader.read_state()
+    try:
+        rig.station.leader.set_pose([v + 0.3 for v in leader.joints_rad], 0.0)  # far away, gripper shut
+        time.sleep(1.0)
+        pose = client.get("/api/sim/pose").json()
+        assert pose["joints_rad"] == before
+        assert abs(pose["opening_mm"] - opening) < 0.5
+        assert rig.gripper.frozen_held > held  # the loop ran and its commands were held
+    finally:
+        rig.station.leader.set_pose(list(leader.joints_rad), leader.gripper_pct)
+    assert client.post("/api/session/arm").status_code == 200
+    assert not rt._rig.gripper.frozen
+    assert client.post("/api/session/disarm").status_code == 200
 
 
 def test_only_arm_clears_the_estop_and_then_scripted_runs(estopped: TestClient) -> None:
