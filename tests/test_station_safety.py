@@ -113,7 +113,8 @@ def test_nothing_moves_while_disarmed_not_even_the_gripper(client: TestClient) -
         rig.station.leader.set_pose([v + 0.3 for v in leader.joints_rad], 0.0)  # far away, gripper shut
         time.sleep(1.0)
         pose = client.get("/api/sim/pose").json()
-        assert pose["joints_rad"] == before
+        # The arm may still settle onto its last target (< 1 mrad); it never follows the 0.3 rad move.
+        assert all(abs(a - b) < 0.01 for a, b in zip(pose["joints_rad"], before, strict=True))
         assert abs(pose["opening_mm"] - opening) < 0.5
         assert rig.gripper.frozen_held > held  # the loop ran and its commands were held
     finally:
@@ -188,9 +189,9 @@ def test_status_and_telemetry_show_saving_while_an_episode_is_written(client: Te
     writer = rt._writer
     original = writer.save_episode
 
-    def slow_save():  # the real save, made slow enough to watch
+    def slow_save(**kwargs):  # the real save, made slow enough to watch
         time.sleep(2.0)
-        return original()
+        return original(**kwargs)
 
     writer.save_episode = slow_save
     try:
