@@ -41,6 +41,8 @@ def client(tmp_path_factory: pytest.TempPathFactory):
 
 
 def _reset(client: TestClient) -> None:
+    # A latched e-stop (a previous test's) refuses a scene reset: only an explicit arm clears it.
+    assert client.post("/api/session/arm").status_code == 200
     assert client.post("/api/sim/reset", json={"seed": client.app_seed}).status_code == 200
     assert client.post("/api/session/arm").status_code == 200
 
