@@ -13,6 +13,7 @@ import numpy as np
 
 from experiment.metrics import (
     PAPER_BAND,
+    STABLE_HOLD_STATES,
     EpisodeRegime,
     TeacherBand,
     band_mean_sd,
@@ -68,3 +69,16 @@ def measured_band(reader: DatasetReader, stable_episodes: Iterable[int],
         return PAPER_BAND
     source = f"measured on {Path(reader.root).name}"
     return band_mean_sd(values, source) if variant == "mean_sd" else band_p10_p90(values, source)
+
+
+def hold_opening_mm(reader: DatasetReader, episodes: Iterable[int]) -> float | None:
+    """Median follower gripper opening over the stable-hold frames of the given episodes (the opening
+    a reflex-data policy learns to predict while holding; the arbiter's thresholds sit above it)."""
+    values: list[float] = []
+    for episode in episodes:
+        frames = reader.frames(episode)
+        where = f"episode {episode} of {reader.root}"
+        states = reader.decode_enum(REFLEX_STATE_KEY, _require(frames, REFLEX_STATE_KEY, where))
+        grip = _require(frames, "observation.state", where)[:, GRIPPER_INDEX]
+        values += [float(g) for g, st in zip(grip, states, strict=True) if st in STABLE_HOLD_STATES]
+    return float(np.median(values)) if values else None

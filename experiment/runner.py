@@ -28,14 +28,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from controller.config_loader import to_mapping
 from experiment.metrics import (
     PAPER_BAND,
-    STABLE_HOLD_STATES,
     TeacherBand,
     band_mean_sd,
     band_p10_p90,
@@ -43,7 +41,7 @@ from experiment.metrics import (
 )
 from experiment.plan import Condition, ExperimentPlan, Labeling, Variant
 from experiment.report import ReportInput, TrialRecord, write_report
-from experiment.rollouts import regime_of_episode, stable_hold_fn_min
+from experiment.rollouts import hold_opening_mm, regime_of_episode, stable_hold_fn_min
 from experiment.simulated_panel import PanelErrorModel, label_episodes
 from storage.index.db import IndexDB
 from storage.index.models import Dataset, Episode, Outcome
@@ -241,7 +239,7 @@ class Experiment:
                                            contact.selected_episode_ids)
             ids = {"visual": visual_row.id, "contact": contact_row.id}
         return {"band": _band_json(band), "band_p10_p90": _band_json(p1090) if p1090 else None,
-                "hold_opening_mm": _hold_opening_mm(reflex, stable),
+                "hold_opening_mm": hold_opening_mm(reflex, stable),
                 "stable_reflex_episodes": stable, "selections": ids,
                 "visual_selected": visual.selected_episode_indices,
                 "contact_selected": contact.selected_episode_indices}
@@ -371,17 +369,6 @@ class Experiment:
 
     def valid_report(self, rec: dict[str, Any]) -> bool:
         return False  # always rebuilt: cheap, and it must reflect the latest labels
-
-
-def _hold_opening_mm(reader: DatasetReader, episodes: Sequence[int]) -> float | None:
-    """Median follower gripper opening over the stable-hold frames of the given episodes."""
-    values = []
-    for episode in episodes:
-        frames = reader.frames(episode)
-        states = reader.decode_enum("reflex.state", frames["reflex.state"])
-        grip = frames["observation.state"][:, 6]
-        values += [float(g) for g, st in zip(grip, states, strict=True) if st in STABLE_HOLD_STATES]
-    return float(np.median(values)) if values else None
 
 
 def _band_json(band: TeacherBand) -> dict[str, Any]:

@@ -12,10 +12,14 @@ from __future__ import annotations
 import socket
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import httpx
 import pytest
+
+from experiment.rollouts import hold_opening_mm
+from storage.reader import DatasetReader
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
@@ -44,9 +48,13 @@ def server_url(tmp_path_factory: pytest.TempPathFactory):
     import uvicorn
 
     from server.app import ServerSettings, create_app
+    from server.auth import OWNER_NAME, UserStore
     from server.runtime import RuntimeConfig
 
-    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=tmp_path_factory.mktemp("station"))))
+    data = tmp_path_factory.mktemp("station")
+    store = UserStore(data / "users.json")
+    token = store.ensure_owner()  # what the first `serve` does
+    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=data)))
     port = _free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
                                            ws="websockets-sansio"))
@@ -57,19 +65,24 @@ def server_url(tmp_path_factory: pytest.TempPathFactory):
         assert time.monotonic() < deadline, "server did not start"
         time.sleep(0.1)
     url = f"http://127.0.0.1:{port}"
-    with httpx.Client(base_url=url + "/api", timeout=30) as api:
+    headers = {"Authorization": f"Bearer {token}"}
+    with httpx.Client(base_url=url + "/api", timeout=30, headers=headers) as api:
         seed = api.get("/status").json()["scene"]["seed"]
         assert api.post("/sim/scripted", json={"record": True}).status_code == 200
         _wait(lambda: api.get("/status").json()["episodes_saved"] == 1)
         # The demonstration's own scene again, armed: the replayed arm finds the cup where it was.
+        demo = DatasetReader(data / "datasets" / "station")
+        hold_mm = hold_opening_mm(demo, [0])  # where the demonstration held the cup (varies per scene)
+        assert hold_mm is not None
         assert api.post("/sim/reset", json={"seed": seed}).status_code == 200
         assert api.post("/session/arm").status_code == 200
-    yield url
+    yield url, lambda: store.issue_login_code(OWNER_NAME), hold_mm
     server.should_exit = True
     thread.join(15)
 
 
-def test_deploy_panel_runs_a_policy_arbiter_rollout(server_url: str) -> None:
+def test_deploy_panel_runs_a_policy_arbiter_rollout(server_url: tuple[str, Callable[[], str], float]) -> None:
+    server_url, new_code, hold_mm = server_url
     ARTIFACTS.mkdir(exist_ok=True)
     with playwright_api.sync_playwright() as pw:
         browser = pw.chromium.launch(
@@ -79,7 +92,10 @@ def test_deploy_panel_runs_a_policy_arbiter_rollout(server_url: str) -> None:
         page = browser.new_page(viewport={"width": 1500, "height": 1400})
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(server_url + "/console", wait_until="domcontentloaded", timeout=60_000)
+        # Signed in by a one-time login link (what `serve` prints), which sets the session cookie.
+        page.goto(server_url + "/login?next=/console#code=" + new_code(), wait_until="domcontentloaded",
+                  timeout=60_000)
+        page.wait_for_url("**/console", timeout=60_000)
         page.set_default_timeout(60_000)
         expect = playwright_api.expect
         expect(page.locator("#conn")).to_have_text("live", timeout=20_000)
@@ -91,9 +107,10 @@ def test_deploy_panel_runs_a_policy_arbiter_rollout(server_url: str) -> None:
         expect(page.locator("#deploy-g-close")).to_be_disabled()
         page.click("#deploy-with-arbiter")
         expect(page.locator("#deploy-with-arbiter")).to_have_class("on")
-        # The demonstration holds the cup at ~55-56 mm: close intent above that, open near the stroke.
-        page.fill("#deploy-g-close", "60")
-        page.fill("#deploy-g-open", "66")
+        # Close intent above the opening the demonstration held the cup at, open intent well above it
+        # (the margins the experiment plan uses, experiment.plan.EvaluateStep).
+        page.fill("#deploy-g-close", f"{hold_mm + 4.0:.1f}")
+        page.fill("#deploy-g-open", f"{hold_mm + 10.0:.1f}")
         page.click("#deploy-start", no_wait_after=True)
         expect(page.locator("#deploy-state")).to_contain_text("policy_arbiter", timeout=10_000)
         expect(page.locator("#deploy-state")).to_contain_text("running", timeout=10_000)
