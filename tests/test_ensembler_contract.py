@@ -1,13 +1,10 @@
 """The runtime's numpy ensembler gives the same actions as the training contract's
-``policy.inference.TemporalEnsembler`` (skipped until the trainer is in the tree)."""
+``policy.inference.TemporalEnsembler``."""
 
 import numpy as np
-import pytest
-
-pytest.importorskip("policy.inference")
-from policy.inference import TemporalEnsembler as Theirs
 
 from controller.policy_runtime import TemporalEnsembler as Ours
+from policy.inference import TemporalEnsembler as Theirs
 
 
 def test_runtime_ensembler_matches_the_contract() -> None:

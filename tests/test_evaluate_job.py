@@ -1,6 +1,5 @@
-"""The ``evaluate`` job kind (server.evaluate_job) against the jobs service's kind interface.
-
-Skipped until the jobs package (``server.jobs``, issue #11) is in the tree."""
+"""The ``evaluate`` job kind (server.evaluate_job) against the jobs service's kind interface, and
+registered among the built-in kinds the server runs."""
 
 from __future__ import annotations
 
@@ -8,11 +7,8 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("server.jobs.kinds")
-
-from server.jobs.kinds import JobContext, KindRegistry, ParamError, ParamErrors
-
 from server.evaluate_job import EvaluateParams, evaluate_kind, resolve_checkpoint
+from server.jobs.kinds import JobContext, KindRegistry, ParamError, ParamErrors
 
 
 def _ctx(tmp_path: Path) -> JobContext:
@@ -20,10 +16,13 @@ def _ctx(tmp_path: Path) -> JobContext:
                       index_url=f"sqlite:///{tmp_path}/index.sqlite", python="python")
 
 
-def test_kind_registers_beside_the_builtins() -> None:
+def test_kind_is_registered_among_the_builtins() -> None:
     from server.jobs.builtin import default_kinds
 
-    assert "evaluate" in KindRegistry([*default_kinds(), evaluate_kind()]).names()
+    names = KindRegistry(default_kinds()).names()
+    assert "evaluate" in names and {"train", "lerobot-train", "export"} <= set(names)
+    (kind,) = [k for k in default_kinds() if k.name == "evaluate"]
+    assert kind.params_type is EvaluateParams and not kind.resumable
 
 
 def test_params_are_validated_and_paths_stay_inside_the_data_dir(tmp_path: Path) -> None:

@@ -1,6 +1,7 @@
 """Jobs over REST with the local backend: every route and state transition, validation errors that
 name the field, cancel of the whole process tree, the concurrency limit, progress (JSON and SSE),
-logs, artifacts, roles, and a server that dies with a running job (interrupted, then resumed).
+logs, artifacts, roles and sign-in (always on: a bearer token or the session cookie, never
+``?token=``; a loopback Host), and a server that dies with a running job (interrupted, then resumed).
 
 The mechanism runs real children: the ``export`` kind (a real export through ``storage.curate``)
 and ``pace`` (``tests/job_programs/pace.py``, a small program that counts steps, checkpoints and
@@ -23,20 +24,20 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from fastapi.testclient import TestClient
 from jobs_helpers import DATASET, index_dataset, test_kinds, wait_for, write_tiny_dataset
 
 from server.app import ServerSettings, create_app
 from server.auth import UserStore
 from server.jobs.service import JobsConfig, JobService
 from server.runtime import RuntimeConfig
+from server.testing import loopback_client
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 @dataclass
 class Station:
-    client: TestClient
+    client: Any  # a loopback TestClient (server.testing): the Host guard refuses ``testserver``
     service: JobService
     data: Path
     tokens: dict[str, str]
@@ -89,7 +90,7 @@ def make_station(tmp_path: Path, template: Path, **config: Any) -> Station:
         app.state.jobs.index_url, data, JobsConfig(poll_period_s=0.1, **config), kinds=test_kinds()
     )
     app.state.jobs = service
-    return Station(TestClient(app), service, data, tokens)
+    return Station(loopback_client(app), service, data, tokens)
 
 
 @pytest.fixture
@@ -255,8 +256,6 @@ def test_annotators_get_nothing_admins_and_operators_everything(station: Station
     assert c.get("/api/jobs", headers=station.auth("ann")).status_code == 403
     for user in ("op", "chief"):
         assert c.get(f"/api/jobs/{jid}", headers=station.auth(user)).status_code == 200
-    if not station.client.app.state.auth.required:  # auth off on loopback: the local operator
-        assert c.get("/api/jobs").status_code == 200
     schema = c.get("/openapi.json").json()["paths"]
     for path in (
         "/api/jobs",
@@ -272,14 +271,43 @@ def test_annotators_get_nothing_admins_and_operators_everything(station: Station
         assert path in schema, path
 
 
-def test_auth_required_refuses_tokenless_requests(tmp_path: Path, template: Path) -> None:
-    st = make_station(tmp_path, template)
-    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=st.data), auth_required=True))
-    app.state.jobs = st.service
-    c = TestClient(app)
+def test_sign_in_is_always_required_and_never_by_query_token(station: Station) -> None:
+    """Authentication is always on: no credential is 401 on every jobs route; ``?token=`` is no
+    credential (it would end up in logs and history); the session cookie the sign-in page sets works
+    for REST and the SSE stream; a foreign Host or a foreign Origin on a launch is refused."""
+    c = station.client
+    job = station.submit("pace", {"steps": 2, "period_s": 0.01})
+    station.wait_state(job["id"], "succeeded")
+    jid, token = job["id"], station.tokens["op"]
+    paths = ["/api/jobs", "/api/jobs/kinds", "/api/jobs/sources", f"/api/jobs/{jid}", f"/api/jobs/{jid}/log",
+             f"/api/jobs/{jid}/progress", f"/api/jobs/{jid}/events", f"/api/jobs/{jid}/files/progress.jsonl"]
+    for path in paths:
+        r = c.get(path)
+        assert r.status_code == 401 and "sign in" in r.json()["detail"], (path, r.status_code, r.text)
+        r = c.get(path + f"?token={token}")
+        assert r.status_code == 401, (path, r.status_code)
+    for path in ("/api/jobs", f"/api/jobs/{jid}/cancel", f"/api/jobs/{jid}/resume"):
+        assert c.post(path, json={"kind": "pace", "params": {}}).status_code == 401, path
+        assert c.post(path + f"?token={token}", json={"kind": "pace", "params": {}}).status_code == 401, path
+    assert c.get("/api/jobs", headers=station.auth("op")).json()["total"] == 1  # nothing was launched
+    assert c.get("/jobs").status_code == 200  # the page itself is public; it sends a 401 to /login
+
+    r = c.post("/api/auth/login", json={"token": token})
+    assert r.status_code == 200 and "httponly" in r.headers["set-cookie"].lower()
+    try:
+        assert c.get("/api/jobs").status_code == 200  # the cookie alone signs the request in
+        with c.stream("GET", f"/api/jobs/{jid}/events") as events:
+            assert events.status_code == 200
+            assert any(line == "event: end" for line in events.iter_lines())
+        r = c.post("/api/jobs", json={"kind": "pace", "params": {"steps": 1}},
+                   headers={"Origin": "http://evil.example"})
+        assert r.status_code == 403, r.text
+        assert c.get("/api/jobs").json()["total"] == 1
+    finally:
+        c.cookies.clear()
     assert c.get("/api/jobs").status_code == 401
-    assert c.get("/api/jobs", headers=st.auth("op")).status_code == 200
-    st.service.close()
+    foreign = c.get("http://testserver/api/jobs", headers=station.auth("op"))
+    assert foreign.status_code == 421, foreign.text
 
 
 # ------------------------------------------------------------------------------- cancel, queue, fail
@@ -351,7 +379,7 @@ def test_a_failing_child_fails_the_job_with_its_error_line_and_can_be_retried(st
 def test_progress_events_stream_until_the_job_ends(station: Station) -> None:
     job = station.submit("pace", {"steps": 15, "period_s": 0.05})
     events: list[tuple[str, Any]] = []
-    with station.client.stream("GET", f"/api/jobs/{job['id']}/events?token={station.tokens['op']}") as r:
+    with station.client.stream("GET", f"/api/jobs/{job['id']}/events", headers=station.auth("op")) as r:
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
         name = None
         for line in r.iter_lines():

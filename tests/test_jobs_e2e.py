@@ -1,18 +1,21 @@
 """Real-browser test of the Jobs page (Playwright + Debian's chromium, never ``playwright install``).
 
-A live uvicorn server (station runtime not started: lifespan off) with the jobs service. On the
-page, signed in as an operator: a bad launch shows the field's error; an export
-job is launched from the form and watched to the end (state, progress bar, artifact); a job that
-reports a loss (``pace``, a real small program) draws the live loss curve, shows its log and is
-cancelled from the table; with ``policy`` merged, a short training job is launched and watched to
-the end with its checkpoint links. Skipped when Playwright or /usr/bin/chromium is missing.
+A live uvicorn server (station runtime not started: lifespan off) with the jobs service. Not signed
+in, the page sends the browser to ``/login?next=/jobs``; a one-time login link (what ``serve`` and
+``users login`` print) signs it in with the session cookie and returns to the page, which keeps no
+token in its storage or URLs. Signed in as an operator: a bad launch shows the field's error; an
+export job is launched from the form and watched to the end (state, progress bar, artifact); a job
+that reports a loss (``pace``, a real small program) draws the live loss curve over server-sent
+events, shows its log and is cancelled from the table; a short training job (our ACT) is launched
+and watched to the end with its checkpoint links. Skipped when Playwright or /usr/bin/chromium is
+missing.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,7 +36,7 @@ if not CHROMIUM.exists():
 class Live:
     url: str
     app: object
-    token: str
+    new_code: Callable[[], str]  # a fresh one-time login code for the operator
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +50,8 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
     from server.runtime import RuntimeConfig
 
     data = tmp_path_factory.mktemp("jobs-e2e")
-    token = UserStore(data / "users.json").add("op-e2e", "operator")
+    store = UserStore(data / "users.json")
+    store.add("op-e2e", "operator")
     root = write_tiny_dataset(data / "datasets" / DATASET, episodes=4, frames=14)
     index_dataset(data, root)
     app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=data)))
@@ -64,7 +68,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
     while not server.started:
         assert time.monotonic() < deadline, "server did not start"
         time.sleep(0.1)
-    yield Live(f"http://127.0.0.1:{port}", app, token)
+    yield Live(f"http://127.0.0.1:{port}", app, lambda: store.issue_login_code("op-e2e"))
     server.should_exit = True
     thread.join(15)
     app.state.jobs.close()
@@ -77,9 +81,14 @@ def page(live: Live):  # type: ignore[no-untyped-def]
         pg = browser.new_page(viewport={"width": 1400, "height": 1000})
         errors: list[str] = []
         pg.on("pageerror", lambda e: errors.append(str(e)))
-        pg.goto(f"{live.url}/jobs?token={live.token}")  # the page keeps it, as the other pages do
+        pg.goto(f"{live.url}/jobs")  # not signed in: on to the sign-in page, and back after it
+        pg.wait_for_url("**/login?next=%2Fjobs", timeout=60_000)
+        pg.goto(f"{live.url}/login?next=/jobs#code={live.new_code()}")  # the one-time link
+        pg.wait_for_url("**/jobs", timeout=60_000)
         pg.wait_for_selector("#work:not([hidden])")
+        assert pg.locator("#who").inner_text() == "op-e2e"
         yield pg
+        assert pg.evaluate("() => localStorage.length + sessionStorage.length") == 0  # the cookie only
         assert not errors, errors
         browser.close()
 
@@ -137,7 +146,6 @@ def test_a_running_job_draws_its_loss_curve_and_is_cancelled(page, live: Live) -
 
 
 def test_launch_a_short_training_job_and_watch_it_finish(page, live: Live) -> None:  # type: ignore[no-untyped-def]
-    pytest.importorskip("policy.train")
     from test_jobs_train import TINY
 
     page.select_option("#kind", "train")
@@ -152,5 +160,15 @@ def test_launch_a_short_training_job_and_watch_it_finish(page, live: Live) -> No
     assert _row(page, job_id).locator(".step").inner_text() == "10 / 10"
     page.wait_for_function("() => Number(document.getElementById('loss-plot').dataset.points) >= 2")
     links = page.locator("#artifacts a")
-    assert links.count() >= 2 and "model.safetensors" in links.first.get_attribute("href")
+    href = links.first.get_attribute("href")
+    assert links.count() >= 2 and "model.safetensors" in href and "token" not in href
+    # The link works with the session cookie alone (what a click sends).
+    res = page.request.get(live.url + href)
+    assert res.status == 200 and len(res.body()) > 1000
     page.screenshot(path=str(ARTIFACTS / "jobs-train.png"), full_page=True)
+
+
+def test_sign_out_returns_to_the_sign_in_page(page, live: Live) -> None:  # type: ignore[no-untyped-def]
+    page.click("#sign-out")
+    page.wait_for_url("**/login?next=%2Fjobs", timeout=60_000)
+    assert page.request.get(live.url + "/api/jobs").status == 401  # the session cookie is gone

@@ -2,7 +2,7 @@
 a job, its RUN/progress.jsonl read into the job (two seeds: one run directory each), checkpoints
 and summaries as artifacts, and an interrupted job resumed from its last checkpoint to the end.
 
-Runs once ``policy`` is merged (skipped before); a tiny ACT (``--set`` overrides) keeps it short.
+A tiny ACT (``--set`` overrides) keeps it short.
 """
 
 from __future__ import annotations
@@ -14,8 +14,6 @@ from pathlib import Path
 import pytest
 from jobs_helpers import index_dataset, wait_for, write_tiny_dataset
 from test_jobs_api import Station, make_station
-
-pytest.importorskip("policy.train")
 
 TINY = [
     "image_height=32",

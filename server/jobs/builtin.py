@@ -1,5 +1,6 @@
-"""The built-in job kinds: ``export``, ``train`` (our ACT, the contract's ``train`` command) and
-``lerobot-train`` (the real ``lerobot-train`` in a separate Python environment).
+"""The built-in job kinds: ``export``, ``train`` (our ACT, the contract's ``train`` command),
+``lerobot-train`` (the real ``lerobot-train`` in a separate Python environment) and ``evaluate``
+(``server/evaluate_job.py``: policy trials in the simulated station).
 
 Variants are the paper's policy variants (Table "Policy variants"): ``reflex`` (reflex-data policy),
 ``screened-manual`` (visually screened manual-data policy: train on a screened selection),
@@ -388,7 +389,9 @@ LEROBOT_TRAIN = JobKind(
 
 
 def default_kinds() -> list[JobKind]:
-    return [TRAIN, LEROBOT_TRAIN, EXPORT]
+    from server.evaluate_job import evaluate_kind  # #12's kind: policy trials in the simulated station
+
+    return [TRAIN, LEROBOT_TRAIN, EXPORT, evaluate_kind()]
 
 
 def shell_line(argv: list[str]) -> str:

@@ -1,15 +1,22 @@
 // Reflex Station jobs page: launch training / export jobs, watch them (table, progress bars, ETA, a
 // live loss curve over server-sent events, the log tail), cancel or resume them, open artifacts.
-// Plain JavaScript, no build step. Auth off on loopback: the local operator; otherwise a token.
+// Plain JavaScript, no build step. Signed in by the HttpOnly session cookie (from /login): REST,
+// the EventSource and artifact links all carry it; no token is kept in the page or put in a URL.
 "use strict";
 
-const TOKEN_KEY = "reflexJobsToken";
-let token = storedToken(TOKEN_KEY);
 const st = { jobs: [], selected: null, points: [], events: null, logTimer: null, sources: null };
 
-function request(method, path, body) { return apiFetch(method, path, body, token); }
+function toSignIn() { location.replace("/login?next=" + encodeURIComponent(location.pathname)); }
+
+async function request(method, path, body) {
+  try {
+    return await apiFetch(method, path, body);
+  } catch (e) {
+    if (e.status === 401) toSignIn();  // not signed in, or the session ended
+    throw e;
+  }
+}
 async function api(method, path, body) { return (await request(method, path, body)).json(); }
-function q(url) { return token ? url + (url.includes("?") ? "&" : "?") + "token=" + encodeURIComponent(token) : url; }
 function el(tag, text, cls) { const e = document.createElement(tag); if (text !== undefined) e.textContent = text; if (cls) e.className = cls; return e; }
 
 function eta(s) {
@@ -21,9 +28,9 @@ function eta(s) {
 
 // --- sign-in ---------------------------------------------------------------------------------------------
 
-function showSignin(reason) {
-  $("work").hidden = true; $("signin").hidden = false; $("sign-out").hidden = true;
-  $("signin-error").textContent = reason || "";
+function showRefused(reason) {
+  $("work").hidden = true; $("refused").hidden = false;
+  $("refused-reason").textContent = reason || "";
 }
 
 async function start() {
@@ -32,10 +39,15 @@ async function start() {
     info = await api("GET", "/jobs/kinds");
     st.sources = await api("GET", "/jobs/sources");
   } catch (e) {
-    showSignin(e.status === 401 || e.status === 403 ? e.message : "cannot reach the server: " + e.message);
+    if (e.status === 401) return;  // on the way to /login
+    showRefused(e.status === 403 ? e.message + " (jobs are for operators and admins)" : "cannot reach the server: " + e.message);
     return;
   }
-  $("signin").hidden = true; $("work").hidden = false; $("sign-out").hidden = !token;
+  try {
+    const me = await api("GET", "/auth/me");
+    $("who").textContent = me.user.name;
+  } catch (e) { /* the name is only shown */ }
+  $("refused").hidden = true; $("work").hidden = false; $("sign-out").hidden = false;
   const backend = $("backend");
   backend.innerHTML = "";
   for (const b of info.backends) {
@@ -61,14 +73,10 @@ function fillSources() {
   }
 }
 
-$("signin-form").addEventListener("submit", (ev) => {
-  ev.preventDefault();
-  token = $("token-input").value.trim();
-  $("token-input").value = "";
-  localStorage.setItem(TOKEN_KEY, token);
-  start();
+$("sign-out").addEventListener("click", async () => {
+  try { await signOut(); } catch (e) { /* signed out either way */ }
+  toSignIn();
 });
-$("sign-out").addEventListener("click", () => { localStorage.removeItem(TOKEN_KEY); token = ""; showSignin("signed out"); });
 
 // --- launch ----------------------------------------------------------------------------------------------
 
@@ -175,9 +183,13 @@ async function select(id) {
   showJob(job);
   await showLog(id);
   if (job.state === "queued" || job.state === "running") {
-    st.events = new EventSource(q("/api/jobs/" + id + "/events"));
+    st.events = new EventSource("/api/jobs/" + id + "/events", { withCredentials: true });
     st.events.addEventListener("job", (ev) => onJobEvent(JSON.parse(ev.data)));
     st.events.addEventListener("end", () => { st.events.close(); st.events = null; showLog(id); refresh(); });
+    // A refused stream (401: the session ended) closes for good; the REST call then goes to /login.
+    st.events.addEventListener("error", () => {
+      if (st.events && st.events.readyState === EventSource.CLOSED) { st.events = null; refresh(); }
+    });
     st.logTimer = setInterval(() => showLog(id), 2000);
   }
 }
@@ -203,9 +215,9 @@ function showJob(job) {
   for (const a of job.artifacts) {
     const li = el("li");
     if (a.run_path && !a.is_dir) {
-      const link = el("a", a.label); link.href = q("/api/jobs/" + job.id + "/files/" + a.run_path); li.append(link);
+      const link = el("a", a.label); link.href = "/api/jobs/" + job.id + "/files/" + a.run_path; li.append(link);
     } else if (a.run_path && a.kind === "checkpoint") {
-      const link = el("a", a.label); link.href = q("/api/jobs/" + job.id + "/files/" + a.run_path + "/model.safetensors");
+      const link = el("a", a.label); link.href = "/api/jobs/" + job.id + "/files/" + a.run_path + "/model.safetensors";
       li.append(link, el("span", " " + a.path, "muted"));
     } else {
       li.append(el("span", a.kind + ": " + a.label + " "), el("code", a.path));
