@@ -1,11 +1,6 @@
 """The ``evaluate`` job kind: ``reflex-station evaluate`` launched through the jobs service (#11).
 
-Registering it is one line in ``server.jobs.builtin.default_kinds()``::
-
-    from server.evaluate_job import evaluate_kind
-    return [TRAIN, LEROBOT_TRAIN, EXPORT, evaluate_kind()]
-
-(or ``JobService(kinds=[*default_kinds(), evaluate_kind()])``). The child records every trial as an
+It is registered in ``server.jobs.builtin.default_kinds()``. The child records every trial as an
 episode into ``<data dir>/datasets/eval-job-<id>`` and the shared index (so trials enter the blind
 labeling queue), writes ``trials.csv`` / ``summary.json`` into the job's run directory and appends one
 progress line per trial to ``<run dir>/progress.jsonl`` (``step`` = trials done of ``total_steps``).

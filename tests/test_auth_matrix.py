@@ -30,7 +30,7 @@ ALLOWED: dict[str, set[str]] = {
 # Path parameter values that pass validation but name nothing (a 404 still proves auth passed, and
 # an infinite MJPEG stream is never opened).
 PARAMS = {"direction": "open", "episode_id": "999999", "handle": "0" * 16, "camera": "front",
-          "name": "nosuch"}
+          "name": "nosuch", "job_id": "999999", "path": "nosuch.json"}
 
 
 def docs_table() -> dict[tuple[str, str], str]:
@@ -82,7 +82,7 @@ def station(tmp_path_factory: pytest.TempPathFactory):
 
 
 def _url(path: str) -> str:
-    return re.sub(r"\{(\w+)\}", lambda m: PARAMS.get(m.group(1), "x"), path)
+    return re.sub(r"\{(\w+)(?::\w+)?\}", lambda m: PARAMS.get(m.group(1), "x"), path)  # {p:path} too
 
 
 def test_docs_table_covers_every_route(station) -> None:

@@ -83,12 +83,20 @@ $("sign-out").addEventListener("click", async () => {
 function kindChanged() {
   const kind = $("kind").value;
   for (const e of document.querySelectorAll(".train-only")) e.hidden = kind !== "train";
-  for (const e of document.querySelectorAll(".training")) e.hidden = kind === "export";
+  for (const e of document.querySelectorAll(".training")) e.hidden = kind === "export" || kind === "evaluate";
+  for (const e of document.querySelectorAll(".seeded")) e.hidden = kind === "export";
+  for (const e of document.querySelectorAll(".eval-only")) e.hidden = kind !== "evaluate";
+  for (const e of document.querySelectorAll(".data")) e.hidden = kind === "evaluate";
 }
 $("kind").addEventListener("change", kindChanged);
 
 function launchParams() {
   const kind = $("kind").value, params = {};
+  if (kind === "evaluate") {
+    const seed = $("seeds").value.split(",")[0].trim();
+    return { checkpoint: $("checkpoint").value.trim(), trials: Number($("trials").value), condition: $("condition").value,
+             arbiter: $("arbiter").checked, ...(seed ? { seed: Number(seed) } : {}) };
+  }
   const src = $("source").value;
   if (src.startsWith("d:")) params.dataset = src.slice(2);
   else if (src.startsWith("s:")) params.selection_id = Number(src.slice(2));
