@@ -97,8 +97,20 @@ def _row(page, job_id: int):  # type: ignore[no-untyped-def]
     return page.locator(f'#jobs-table tr[data-job-id="{job_id}"]')
 
 
-def _newest_job_id(page) -> int:  # type: ignore[no-untyped-def]
-    page.wait_for_selector("#jobs-table tbody tr")
+def _launch(page) -> int:  # type: ignore[no-untyped-def]
+    """Click Launch; the id of the job it queued (the table's newest row once it is newer than before:
+    the earlier tests' jobs are in the table already)."""
+    before = page.evaluate(
+        "() => Math.max(0, ...[...document.querySelectorAll('#jobs-table tbody tr')]"
+        ".map(r => Number(r.dataset.jobId)))"
+    )
+    page.click("#launch")
+    page.wait_for_function(
+        "(before) => { const r = document.querySelector('#jobs-table tbody tr');"
+        " return r && Number(r.dataset.jobId) > before; }",
+        arg=before,
+        timeout=60_000,
+    )
     return int(page.locator("#jobs-table tbody tr").first.get_attribute("data-job-id"))
 
 
@@ -115,8 +127,7 @@ def test_launch_an_export_and_watch_it_finish(page, live: Live) -> None:  # type
     page.select_option("#kind", "export")
     page.select_option("#source", f"d:{DATASET}")
     page.select_option("#variant", "reflex")  # tactile-free: the tactile videos are left out
-    page.click("#launch")
-    job_id = _newest_job_id(page)
+    job_id = _launch(page)
     page.wait_for_selector(f'#jobs-table tr[data-job-id="{job_id}"][data-state="succeeded"]', timeout=120_000)
     row = _row(page, job_id)
     assert row.locator("progress").evaluate("b => b.value") == 1
@@ -130,8 +141,7 @@ def test_launch_an_export_and_watch_it_finish(page, live: Live) -> None:  # type
 def test_a_running_job_draws_its_loss_curve_and_is_cancelled(page, live: Live) -> None:  # type: ignore[no-untyped-def]
     page.select_option("#kind", "pace")
     page.fill("#steps", "3000")
-    page.click("#launch")
-    job_id = _newest_job_id(page)
+    job_id = _launch(page)
     page.wait_for_selector(f'#jobs-table tr[data-job-id="{job_id}"][data-state="running"]', timeout=60_000)
     page.wait_for_function(
         "() => Number(document.getElementById('loss-plot').dataset.points) >= 5", timeout=60_000
@@ -154,8 +164,7 @@ def test_launch_a_short_training_job_and_watch_it_finish(page, live: Live) -> No
     page.fill("#seeds", "7")
     page.fill("#steps", "10")
     page.fill("#overrides", " ".join([*TINY, "val_every=5", "ckpt_every=5"]))
-    page.click("#launch")
-    job_id = _newest_job_id(page)
+    job_id = _launch(page)
     page.wait_for_selector(f'#jobs-table tr[data-job-id="{job_id}"][data-state="succeeded"]', timeout=600_000)
     assert _row(page, job_id).locator(".step").inner_text() == "10 / 10"
     page.wait_for_function("() => Number(document.getElementById('loss-plot').dataset.points) >= 2")
