@@ -41,6 +41,34 @@ def station(tmp_path: Path, template: Path, head: LocalRayHead) -> Iterator[Stat
     st.service.close()
 
 
+
+def test_a_submit_waits_for_the_heads_job_agent(tmp_path: Path) -> None:
+    """A head that has just started answers "No available agent" for a while: the submit retries
+    (any other error, or an agent that never comes, still fails the start)."""
+    from server.jobs.backends import Launch, RayBackend
+
+    class Client:
+        def __init__(self, refusals: int, error: str = "No available agent to submit job") -> None:
+            self.refusals, self.error, self.calls = refusals, error, 0
+
+        def submit_job(self, **kw: object) -> str:
+            self.calls += 1
+            if self.calls <= self.refusals:
+                raise RuntimeError(f"Request failed with status code 500: {self.error}, try again later.")
+            return str(kw["submission_id"])
+
+    backend = object.__new__(RayBackend)  # no cluster: the client is the fake below
+    backend.address, backend.entrypoint_num_cpus, backend.agent_wait_s = "http://127.0.0.1:1", None, 60.0
+    launch = Launch(1, 1, ["true"], tmp_path / "run")
+    backend.client = Client(2)
+    assert backend.start(launch).startswith("reflex-job-1-a1-") and backend.client.calls == 3
+    backend.client = Client(1, error="entrypoint refused")
+    with pytest.raises(RuntimeError, match="entrypoint refused"):
+        backend.start(launch)
+    backend.agent_wait_s, backend.client = 0.0, Client(5)
+    with pytest.raises(RuntimeError, match="No available agent"):
+        backend.start(launch)
+
 def test_export_runs_on_the_cluster(station: Station) -> None:
     job = station.submit("export", {"dataset": DATASET, "drop_tactile_video": True})
     assert job["backend"] == "ray"

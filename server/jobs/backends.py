@@ -233,6 +233,7 @@ class RayBackend:
 
         self.address = address
         self.entrypoint_num_cpus = entrypoint_num_cpus
+        self.agent_wait_s = 60.0  # how long a submit waits for the head's job agent (see start)
         # Ray's token authentication (on by default since Ray 2.5x): the cluster's token as a bearer.
         headers = {"Authorization": f"Bearer {token}"} if token else None
         self.client = JobSubmissionClient(address, headers=headers)
@@ -250,13 +251,22 @@ class RayBackend:
         cpus = self.entrypoint_num_cpus if self.entrypoint_num_cpus is not None else launch.num_cpus
         if cpus:
             kwargs["entrypoint_num_cpus"] = cpus
-        return self.client.submit_job(
-            entrypoint=entrypoint,
-            submission_id=submission_id,
-            runtime_env={"env_vars": env},
-            metadata={"reflex_job_id": str(launch.job_id), "attempt": str(launch.attempt)},
-            **kwargs,
-        )
+        # A head that has just started (or whose node agent restarts) answers "No available agent to
+        # submit job" for a few seconds; that is no reason to fail the job, so retry for a while.
+        deadline = time.monotonic() + self.agent_wait_s
+        while True:
+            try:
+                return self.client.submit_job(
+                    entrypoint=entrypoint,
+                    submission_id=submission_id,
+                    runtime_env={"env_vars": env},
+                    metadata={"reflex_job_id": str(launch.job_id), "attempt": str(launch.attempt)},
+                    **kwargs,
+                )
+            except RuntimeError as exc:
+                if "No available agent" not in str(exc) or time.monotonic() > deadline:
+                    raise
+                time.sleep(1.0)
 
     def poll(self, handle: str, launch: Launch | None = None) -> RunState:
         from ray.job_submission import JobStatus
