@@ -34,9 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from statsmodels.stats.proportion import proportion_confint
 
 from benchmarks.machine_reference import measure_reference
-from controller.collect import summarize
 from controller.sim.episode import EpisodeConfig, EpisodeResult, EpisodeRunner
 from controller.types import ControlMode
+from server.commands.collect import summarize
 
 
 def run_many(

@@ -19,14 +19,14 @@ from typing import Any, TextIO
 PROG = "reflex-station"
 
 SUBCOMMAND_MODULES: tuple[str, ...] = (
-    "controller.collect",
+    "server.commands.collect",
     "experiment.cli",
-    "controller.hardware.cli",
+    "server.commands.hardware",
     "server.serve",
     "server.jobs.cli",
     "storage.fsck",
     "storage.index.reindex",
-    "policy.deploy.evaluate",
+    "server.commands.evaluate",
     "server.train_cli",
 )
 """Dotted names of modules with a ``register(subparsers)`` function, added after the built-ins."""

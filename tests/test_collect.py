@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from controller import collect
 from server import cli
+from server.commands import collect
 
 
 def _error(capsys, argv) -> str:

@@ -6,7 +6,7 @@ import io
 
 from sqlalchemy import select
 
-from controller import collect
+from server.commands import collect
 from storage.index.models import Episode
 from storage.index.schema import open_index
 from storage.reader import DatasetReader

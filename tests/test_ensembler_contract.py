@@ -5,9 +5,8 @@ import numpy as np
 import pytest
 
 pytest.importorskip("policy.inference")
-from policy.inference import TemporalEnsembler as Theirs
-
 from controller.policy_runtime import TemporalEnsembler as Ours
+from policy.inference import TemporalEnsembler as Theirs
 
 
 def test_runtime_ensembler_matches_the_contract() -> None:

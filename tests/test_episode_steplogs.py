@@ -36,7 +36,7 @@ def test_live_station_episode_keeps_a_replayable_step_log(tmp_path: Path) -> Non
 
 
 def test_collect_episode_keeps_a_replayable_step_log(tmp_path: Path) -> None:
-    from controller.collect import main
+    from server.commands.collect import main
 
     argv = ["--mode", "reflex", "--out", str(tmp_path), "--episodes", "1", "--dataset", "d",
             "--no-render-process"]

@@ -10,9 +10,8 @@ import pytest
 
 pytest.importorskip("server.jobs.kinds")
 
-from server.jobs.kinds import JobContext, KindRegistry, ParamError, ParamErrors
-
 from server.evaluate_job import EvaluateParams, evaluate_kind, resolve_checkpoint
+from server.jobs.kinds import JobContext, KindRegistry, ParamError, ParamErrors
 
 
 def _ctx(tmp_path: Path) -> JobContext:
