@@ -76,3 +76,41 @@ def test_the_check_sees_lazy_and_relative_imports(tmp_path: Path) -> None:
     assert {"controller.storage.writer", "server.cli"} <= names
     top = {n for _line, n in imported_modules(probe, module="controller.sim.probe", top_level_only=True)}
     assert "server.cli" not in top
+
+
+def module_level_graph() -> dict[str, set[str]]:
+    """Each module's imports executed at import time (module top, not ``if TYPE_CHECKING`` or functions)."""
+    paths = {module_name(path): path for floor in FLOORS for path in modules_of(floor)}
+    return {
+        name: {n for _line, n in imported_modules(path, top_level_only=True) if n in paths and n != name}
+        for name, path in paths.items()
+    }
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """One cycle per strongly connected group of more than one module (iterative DFS, no recursion)."""
+    cycles: list[list[str]] = []
+    done: set[str] = set()
+    for start in sorted(graph):
+        if start in done:
+            continue
+        stack: list[tuple[str, list[str]]] = [(start, [start])]
+        while stack:
+            node, path = stack.pop()
+            for nxt in sorted(graph[node]):
+                if nxt == start:
+                    cycles.append(path)
+                elif nxt not in path and nxt not in done:
+                    stack.append((nxt, [*path, nxt]))
+        done.add(start)
+        if cycles:
+            break  # one is enough to fail with a readable message
+    return cycles
+
+
+def test_no_module_level_import_cycles() -> None:
+    assert import_cycles(module_level_graph()) == []
+
+
+def test_the_cycle_search_finds_a_cycle() -> None:
+    assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == [["a", "b", "c"]]
