@@ -78,7 +78,7 @@ def _wait_hot(conn: Connection, spin_s: float, timeout_s: float | None) -> bool:
 def _worker_main(config: StationConfig, rings: list[_Ring], conn: Connection) -> None:
     import cv2
 
-    from controller.sim.station import StationHardware
+    from controller.sim.hardware import StationHardware
 
     cv2.setNumThreads(1)  # one process, one core: OpenCV's own pool would only contend
     hardware = StationHardware(config)
