@@ -24,12 +24,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from controller.config_loader import validate_tree
+from controller.tactile.calibration_result import SensorCalibration
 from controller.tactile.config import TactileConfig
 from controller.tactile.metrics import TactileProcessor, color_difference
 from controller.types import Frame, NoiseStats, SensorNoise
@@ -42,26 +42,6 @@ class CalibrationError(ValueError):
         super().__init__(f"tactile calibration of sensor {sensor!r} failed: {reason}")
         self.sensor = sensor
         self.reason = reason
-
-
-@dataclass(frozen=True, slots=True, eq=False)  # numpy fields: compare explicitly, not with ==
-class SensorCalibration:
-    """Result of calibrating one sensor: what ``TactileProcessor`` compares frames against.
-
-    ``baseline`` HxWx3 uint8 BGR mean of the calibration frames, ``baseline_gray`` its grey image (for
-    optical flow); ``contact_threshold`` in grey levels of ``|d|``; ``noise`` the non-contact noise of
-    every proxy (``noise.contact_threshold`` repeats the threshold); ``image_noise_level`` the mean
-    ``|d|`` of the calibration frames (grey levels); ``frames_used`` how many frames were averaged.
-    """
-
-    sensor: str
-    baseline: np.ndarray
-    baseline_gray: np.ndarray
-    contact_threshold: float
-    noise: SensorNoise
-    image_shape: tuple[int, int, int]
-    image_noise_level: float = 0.0
-    frames_used: int = 0
 
 
 def noise_stats(values: Sequence[float] | np.ndarray) -> NoiseStats:

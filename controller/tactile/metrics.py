@@ -60,7 +60,7 @@ from controller.tactile.config import DisPreset, FlowMethod, TactileConfig
 from controller.types import Frame, SideMetrics
 
 if TYPE_CHECKING:
-    from controller.tactile.calibration import SensorCalibration
+    from controller.tactile.calibration_result import SensorCalibration
 
 FN_SCALE = 100.0
 """F_n = FN_SCALE * mean(mask * |d|) / 255: a percentage of a full-scale difference."""
