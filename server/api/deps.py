@@ -19,11 +19,13 @@ def principal(request: Request) -> Principal:
         raise HTTPException(
             401,
             # Worded for the person at the page; the API's mechanics are in docs/server.md.
-            "this sign-in is not valid (mistyped token, expired session, or the user was removed): "
-            "sign in again with a current token or login link"
-            if token or cookie
+            "this token is not valid (mistyped, or its user was removed): sign in with a current token"
+            if token
+            else "your session is not valid any more (expired, or its user was removed): sign in again"
+            if cookie
             else "sign in first: open the login link `reflex-station serve` printed (or "
-            f"`reflex-station users login NAME`), or send 'Authorization: Bearer <token>'{hint}",
+            "`reflex-station users login NAME`), or send 'Authorization: Bearer <token>' (an admin "
+            f"creates users with `reflex-station users add NAME --role ROLE`){hint}",
             headers={"WWW-Authenticate": "Bearer"},
         )
     return who

@@ -43,8 +43,12 @@ def login(body: LoginBody, request: Request, response: Response) -> dict[str, An
     who = (policy.store.authenticate(body.token) if body.token is not None
            else policy.store.redeem_login_code(body.code))
     if who is None:
-        what = "token" if body.token is not None else "login code (unknown, used or expired)"
-        raise HTTPException(401, f"invalid {what}")
+        # Worded for the person at the sign-in form (the page shows the detail as it is).
+        if body.token is not None:
+            raise HTTPException(401, "this token is not valid (mistyped, or its user was removed): "
+                                     "sign in with a current token")
+        raise HTTPException(401, "this login link is not valid (unknown, already used or expired): "
+                                 "print a new one with `reflex-station users login NAME`")
     response.set_cookie(SESSION_COOKIE, policy.sessions.issue(who.name), max_age=int(policy.sessions.ttl_s),
                         httponly=True, samesite="strict", path="/",
                         secure=request.url.scheme == "https")
