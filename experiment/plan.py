@@ -145,7 +145,7 @@ def quick_plan() -> ExperimentPlan:
     return ExperimentPlan(
         name="quick",
         collect=CollectStep(reflex_episodes=3, manual_episodes=4),
-        pools=PoolStep(visual_n=1, contact_n=2),
+        pools=PoolStep(visual_n=2, contact_n=2),
         train=TrainStep(steps=10, batch=2),
         # One paired trial per policy and gripper mode on the pi05 schedule (2 queries/s instead of
         # 15): the chain, not the figures, is what the quick plan checks.

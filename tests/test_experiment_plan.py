@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from controller.config_loader import validate_tree
 from experiment.plan import (
     PAPER_SEEDS,
     Condition,
@@ -26,6 +27,8 @@ def test_default_plan_is_the_papers_protocol() -> None:
     assert plan.evaluate.arbiter == (False, True)
     assert multiseed_plan().train.seeds == PAPER_SEEDS
     assert quick_plan().collect.reflex_episodes < 10
+    for built_in in (plan, quick_plan(), multiseed_plan()):  # the built-in plans obey their own rules
+        validate_tree(built_in)
 
 
 def test_plan_from_toml(tmp_path) -> None:  # type: ignore[no-untyped-def]
