@@ -32,6 +32,19 @@ def _joints(client: TestClient) -> list[float]:
     return client.get("/api/sim/pose").json()["joints_rad"]
 
 
+def _settled_opening_mm(client: TestClient, timeout_s: float = 5.0) -> float:
+    """The gripper's opening once it has stopped moving: a command sent while armed (an earlier
+    test's arm/disarm) is still completed by the gripper's own position loop after a disarm."""
+    deadline = time.monotonic() + timeout_s
+    last = client.get("/api/sim/pose").json()["opening_mm"]
+    while True:
+        time.sleep(0.25)
+        now = client.get("/api/sim/pose").json()["opening_mm"]
+        if abs(now - last) < 0.05 or time.monotonic() > deadline:
+            return now
+        last = now
+
+
 @pytest.fixture
 def estopped(client: TestClient):
     assert client.post("/api/session/arm").status_code == 200
@@ -88,15 +101,19 @@ def test_teleop_and_reflex_do_not_move_the_arm_while_estopped(estopped: TestClie
     # latched follower.
     rt = estopped.app.state.runtime
     rig = rt._rig
-    before, opening = _joints(estopped), estopped.get("/api/sim/pose").json()["opening_mm"]
+    opening = _settled_opening_mm(estopped)
+    before = _joints(estopped)
     refused = rig.actuation_refused + rig.gripper.frozen_held
     leader = rig.station.leader.read_state()
-    rig.station.leader.set_pose([v + 0.3 for v in leader.joints_rad], 0.0)  # far away, gripper shut
-    time.sleep(1.0)
-    pose = estopped.get("/api/sim/pose").json()
-    assert pose["joints_rad"] == before
-    assert abs(pose["opening_mm"] - opening) < 0.5
-    assert rig.actuation_refused + rig.gripper.frozen_held > refused
+    try:
+        rig.station.leader.set_pose([v + 0.3 for v in leader.joints_rad], 0.0)  # far away, gripper shut
+        time.sleep(1.0)
+        pose = estopped.get("/api/sim/pose").json()
+        assert pose["joints_rad"] == before
+        assert abs(pose["opening_mm"] - opening) < 0.5
+        assert rig.actuation_refused + rig.gripper.frozen_held > refused
+    finally:  # later tests arm again: leave the leader where it was, not shut
+        rig.station.leader.set_pose(list(leader.joints_rad), leader.gripper_pct)
 
 
 def test_nothing_moves_while_disarmed_not_even_the_gripper(client: TestClient) -> None:
@@ -106,7 +123,8 @@ def test_nothing_moves_while_disarmed_not_even_the_gripper(client: TestClient) -
     rt = client.app.state.runtime
     rig = rt._rig
     assert rig.gripper.frozen
-    before, opening = _joints(client), client.get("/api/sim/pose").json()["opening_mm"]
+    opening = _settled_opening_mm(client)
+    before = _joints(client)
     held = rig.gripper.frozen_held
     leader = rig.station.leader.read_state()
     try:
