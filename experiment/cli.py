@@ -1,6 +1,6 @@
 """``reflex-station experiment [PLAN.toml] --out DIR``: the paper's experiments in the simulated station.
 
-    reflex-station experiment [PLAN.toml] --out DIR [--quick | --multiseed] [--until STEP]
+    reflex-station experiment [PLAN.toml] --out DIR [--quick | --multiseed] [--until STEP] [--progress FILE]
 
 Without a plan file the paper's default plan runs (``experiment.plan.default_plan``); ``--quick`` runs
 the whole chain at toy sizes, ``--multiseed`` the additional-seed robustness plan. A rerun skips the
@@ -37,6 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     preset.add_argument("--quick", action="store_true", help="the whole chain at toy sizes")
     preset.add_argument("--multiseed", action="store_true", help="every variant over the paper's 5 seeds")
     parser.add_argument("--until", choices=STEPS, default=None, help="stop after this step")
+    parser.add_argument("--progress", type=Path, default=None,
+                        help="append one JSON line per finished unit (the jobs service reads it)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,7 +59,12 @@ def run(args: argparse.Namespace) -> int:
         _error(f"--out {args.out} is not a folder")
         return EXIT_USAGE
     try:
-        report = Experiment(plan, args.out).run_all(until=args.until)
+        plan.validate()
+    except ConfigError as exc:
+        _error(f"plan: {exc}")
+        return EXIT_USAGE
+    try:
+        report = Experiment(plan, args.out, progress=args.progress).run_all(until=args.until)
     except ExperimentError as exc:
         _error(str(exc))
         return EXIT_FAILED

@@ -111,7 +111,8 @@ class EvaluateStep:
     def validate(self) -> None:
         require(self.trials >= 1, "trials", "must be >= 1")
         require(self.schedule in ("act", "pi05"), "schedule", "must be 'act' or 'pi05'")
-        require(self.duration_s > 0, "duration_s", "must be > 0")
+        # A trial needs time to reach, grasp and lift (reflex-station evaluate refuses <= 5 s).
+        require(self.duration_s > 5.0, "duration_s", "must be > 5 s")
         require(0 < self.g_close_margin_mm < self.g_open_margin_mm, "g_open_margin_mm",
                 "must be larger than g_close_margin_mm (> 0)")
         require(len(self.conditions) > 0, "conditions", "name at least one condition")
@@ -127,9 +128,14 @@ class ExperimentPlan:
     pools: PoolStep = field(default_factory=PoolStep)
     train: TrainStep = field(default_factory=TrainStep)
     evaluate: EvaluateStep = field(default_factory=EvaluateStep)
+    workers: int = 2
+    """Child processes at once (collection per mode, training runs, evaluation cells), each with one
+    torch thread. 2: this station's 2-core reference machine; every unit is seeded on its own, so the
+    figures do not depend on it."""
 
     def validate(self) -> None:
         require(bool(self.name.strip()), "name", "must not be empty")
+        require(1 <= self.workers <= 64, "workers", "must be in 1..64")
         require(self.pools.visual_n <= self.collect.manual_episodes, "pools.visual_n",
                 f"cannot select {self.pools.visual_n} of {self.collect.manual_episodes} manual episodes")
         require(self.pools.contact_n <= self.collect.manual_episodes, "pools.contact_n",

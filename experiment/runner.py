@@ -22,8 +22,10 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -88,6 +90,13 @@ class Experiment:
     out: Path
     run: Runner = run_cli
     stream: TextIO = field(default_factory=lambda: sys.stdout)
+    progress: Path | None = None
+    """JSONL file to append one record per finished unit to (``step``/``total_steps``: the jobs
+    service's progress format; units are collection per mode, label, pools, each training run, each
+    evaluation cell and the report)."""
+    _units_done: int = field(default=0, init=False, repr=False)
+    _progress_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
+    _t0: float = field(default_factory=time.monotonic, init=False, repr=False)
 
     # ----------------------------------------------------------------------------- bookkeeping
 
@@ -121,6 +130,52 @@ class Experiment:
     def _log(self, name: str) -> Path:
         return self.out / "logs" / f"{name}.log"
 
+    def total_units(self) -> int:
+        p = self.plan
+        return 2 + 2 + len(p.train.variants) * len(p.train.seeds) + len(self._cells()) + 1
+
+    def _unit_done(self, stage: str, what: str) -> None:
+        with self._progress_lock:
+            self._units_done += 1
+            if self.progress is None:
+                return
+            record = {"step": self._units_done, "total_steps": self.total_units(), "stage": stage,
+                      "unit": what, "wall_s": round(time.monotonic() - self._t0, 3)}
+            self.progress.parent.mkdir(parents=True, exist_ok=True)
+            with self.progress.open("a", encoding="utf-8") as fh:
+                fh.write(json.dumps(record) + "\n")
+
+    def _threads_args(self) -> list[str]:
+        # Side-by-side children each get one torch thread (two threads each would oversubscribe).
+        return ["--threads", "1"] if self.plan.workers > 1 else []
+
+    def _in_parallel(self, stage: str, units: Sequence[tuple[str, Callable[[], None]]]) -> None:
+        """Run the units ``plan.workers`` at a time; every unit finishes (a failed one does not
+        orphan the others' children), then the first failure is raised."""
+        errors: list[BaseException] = []
+
+        def one(unit: tuple[str, Callable[[], None]]) -> None:
+            name, work = unit
+            if errors:  # something failed: start nothing new
+                return
+            try:
+                work()
+            except BaseException as exc:  # re-raised below, once the running units have finished
+                errors.append(exc)
+                return
+            self._unit_done(stage, name)
+
+        if self.plan.workers == 1 or len(units) <= 1:
+            for unit in units:
+                one(unit)
+                if errors:
+                    break
+        else:
+            with ThreadPoolExecutor(max_workers=self.plan.workers) as pool:
+                list(pool.map(one, units))
+        if errors:
+            raise errors[0]
+
     def _db(self) -> IndexDB:
         return open_index(self.db_url)
 
@@ -133,16 +188,25 @@ class Experiment:
             done = self.record(step)
             if done is not None and getattr(self, f"valid_{step}")(done):
                 self._say(f"[{step}] done earlier ({done.get('wall_s', 0):.0f} s), skipped")
+                for _ in range(self._step_units(step)):
+                    self._unit_done(step, "done earlier")
             else:
                 t0 = time.monotonic()
                 self._say(f"[{step}] running")
                 payload = getattr(self, f"step_{step}")()
                 payload["wall_s"] = time.monotonic() - t0
                 self._save(step, payload)
+                if step in ("label", "pools", "report"):
+                    self._unit_done(step, step)
                 self._say(f"[{step}] done in {payload['wall_s']:.0f} s")
             if step == until:
                 return None
         return self.out / "report.html"
+
+    def _step_units(self, step: str) -> int:
+        p = self.plan
+        return {"collect": 2, "train": len(p.train.variants) * len(p.train.seeds),
+                "evaluate": len(self._cells())}.get(step, 1)
 
     def _episodes(self, dataset: str) -> int:
         root = self.data_dir / "datasets" / dataset
@@ -153,8 +217,8 @@ class Experiment:
     # 1. collect
     def step_collect(self) -> dict[str, Any]:
         c = self.plan.collect
-        for mode, dataset, n in (("reflex", REFLEX_DATASET, c.reflex_episodes),
-                                 ("manual", MANUAL_DATASET, c.manual_episodes)):
+
+        def collect(mode: str, dataset: str, n: int) -> None:
             have = self._episodes(dataset)
             if have < n:  # resume: episode i has seed c.seed + i, so continue at the next seed
                 self.run(["collect", "--mode", mode, "--episodes", str(n - have),
@@ -163,6 +227,14 @@ class Experiment:
             got = self._episodes(dataset)
             if got != n:
                 raise ExperimentError(f"collect: {dataset} has {got} episodes, the plan asks for {n}")
+
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        with self._db():  # create and migrate the index once, before two children open it together
+            pass
+        self._in_parallel("collect", [
+            (mode, lambda m=mode, d=dataset, n=n: collect(m, d, n))
+            for mode, dataset, n in (("reflex", REFLEX_DATASET, c.reflex_episodes),
+                                     ("manual", MANUAL_DATASET, c.manual_episodes))])
         return {"reflex_episodes": c.reflex_episodes, "manual_episodes": c.manual_episodes}
 
     def valid_collect(self, rec: dict[str, Any]) -> bool:
@@ -267,17 +339,24 @@ class Experiment:
 
     def step_train(self) -> dict[str, Any]:
         runs = {}
+        units = []
         for variant in self.plan.train.variants:
             for seed in self.plan.train.seeds:
                 run_dir = self._run_dir(variant, seed)
-                if not (run_dir / "summary.json").is_file():
-                    args = self._train_args(variant, seed)
-                    if (run_dir / "checkpoints" / "latest").is_file():
-                        args.append("--resume")
-                    self._say(f"  train {variant.value} seed {seed}")
-                    self.run(args, self._log(f"train-{variant.value}-{seed}"))
                 runs[f"{variant.value}/{seed}"] = str(run_dir)
+                units.append((f"{variant.value}/{seed}", lambda v=variant, s=seed: self._train_one(v, s)))
+        self._in_parallel("train", units)
         return {"runs": runs}
+
+    def _train_one(self, variant: Variant, seed: int) -> None:
+        run_dir = self._run_dir(variant, seed)
+        if (run_dir / "summary.json").is_file():
+            return
+        args = self._train_args(variant, seed) + self._threads_args()
+        if (run_dir / "checkpoints" / "latest").is_file():
+            args.append("--resume")
+        self._say(f"  train {variant.value} seed {seed}")
+        self.run(args, self._log(f"train-{variant.value}-{seed}"))
 
     def valid_train(self, rec: dict[str, Any]) -> bool:
         return all((self._run_dir(v, s) / "summary.json").is_file()
@@ -295,21 +374,25 @@ class Experiment:
 
     def step_evaluate(self) -> dict[str, Any]:
         e = self.plan.evaluate
-        names = []
-        for variant, seed, condition, arbiter in self._cells():
+        names = [self._eval_dataset(*cell) for cell in self._cells()]
+
+        def cell_run(variant: Variant, seed: int, condition: Condition, arbiter: bool) -> None:
             name = self._eval_dataset(variant, seed, condition, arbiter)
-            names.append(name)
             have = self._episodes(name)
             if have >= e.trials:
-                continue
+                return
             # Resume an interrupted cell: trial i always has scene seed e.seed + i (paired rows).
             self._say(f"  evaluate {name}")
             self.run(["evaluate", "--checkpoint", str(self._run_dir(variant, seed)),
                       "--trials", str(e.trials - have), "--condition", condition.value,
                       "--arbiter", "on" if arbiter else "off", "--seed", str(e.seed + have),
                       "--schedule", e.schedule, "--duration-s", str(e.duration_s),
-                      *self._arbiter_thresholds(), "--out", str(self.data_dir), "--dataset", name],
+                      *self._arbiter_thresholds(), *self._threads_args(),
+                      "--out", str(self.data_dir), "--dataset", name],
                      self._log(f"evaluate-{name}"))
+
+        self._in_parallel("evaluate", [(self._eval_dataset(*cell), lambda c=cell: cell_run(*c))
+                                       for cell in self._cells()])
         self._label_datasets(names)
         return {"datasets": names}
 

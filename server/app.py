@@ -136,7 +136,7 @@ def create_app(
     _storage_handlers(app)
     _document_errors(app)
 
-    from server.api import admin, episodes, jobs, labeling, login, station
+    from server.api import admin, episodes, jobs, labeling, login, reports, station
     from server.api import deploy as deploy_api
     from server.api import streams as stream_api
     from server.ws import router as ws_router
@@ -145,6 +145,7 @@ def create_app(
         app.include_router(module.router, prefix="/api")
     labeling.install(app, settings)
     jobs.install(app, settings)
+    app.include_router(reports.router)
     app.include_router(ws_router)
 
     if (WEB_DIR / "static").is_dir():

@@ -443,6 +443,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--device", default="cpu", help="torch device for a trained checkpoint (default cpu)")
     parser.add_argument(
+        "--threads", type=int, default=0, help="torch CPU threads for the policy (0: torch's default)"
+    )
+    parser.add_argument(
         "--g-close-mm",
         type=_positive_float,
         default=None,

@@ -36,6 +36,13 @@ def run(args: argparse.Namespace, stream: TextIO | None = None, errors: TextIO |
     from controller.policy_runtime import schedule_for
     from policy.deploy.checkpoints import CheckpointError, load_checkpoint
 
+    if getattr(args, "threads", 0) < 0:
+        return fail(COMMAND, f"--threads must be >= 0, got {args.threads}", errors)
+    if getattr(args, "threads", 0):
+        import torch  # one thread per evaluation when several run side by side (experiment workers)
+
+        torch.set_num_threads(args.threads)
+
     try:
         policy = load_checkpoint(options.checkpoint, schedule_for(options.schedule).period_s, options.device)
     except CheckpointError as exc:

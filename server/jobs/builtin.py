@@ -390,8 +390,9 @@ LEROBOT_TRAIN = JobKind(
 
 def default_kinds() -> list[JobKind]:
     from server.evaluate_job import evaluate_kind  # #12's kind: policy trials in the simulated station
+    from server.experiment_job import experiment_kind  # the paper's experiment chain and its report
 
-    return [TRAIN, LEROBOT_TRAIN, EXPORT, evaluate_kind()]
+    return [TRAIN, LEROBOT_TRAIN, EXPORT, evaluate_kind(), experiment_kind()]
 
 
 def shell_line(argv: list[str]) -> str:

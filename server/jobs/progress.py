@@ -94,7 +94,9 @@ def summarize(latest: list[dict[str, Any]], total_steps: int) -> dict[str, Any] 
     if not latest:
         return None
     step = int(sum(int(r["step"]) for r in latest))
-    total = max(int(total_steps), step, 1)
+    # A kind that cannot know its total before it runs (an experiment from a plan file) writes it.
+    recorded = sum(int(r["total_steps"]) for r in latest if _finite(r.get("total_steps")) is not None)
+    total = max(int(total_steps), recorded, step, 1)
     newest = max(latest, key=lambda r: (_finite(r.get("wall_s")) or 0.0, int(r["step"])))
     metrics = {
         k: _finite(v)
