@@ -25,7 +25,6 @@ from fastapi.staticfiles import StaticFiles
 from controller.config_loader import ConfigError
 from controller.hardware.interfaces import DeviceError
 from server.api.deps import staff
-from server.api.labeling import LabelingConfig
 from server.auth import (
     SESSION_KEY_FILE,
     USERS_FILE,
@@ -40,6 +39,7 @@ from server.runtime import STREAM_NAMES, RuntimeConfig, RuntimeConflict, Station
 from server.security import GuardConfig, RequestGuard
 from server.streams import CameraStreams, StreamConfig
 from server.viewer import Viewer3D, ViewerConfig, runtime_source
+from storage.labeling import LabelingConfig
 
 log = logging.getLogger("reflex_station.server")
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"

@@ -264,7 +264,7 @@ class SessionSigner:
     def _secret(self) -> bytes:
         with self._lock:
             if self._key is None:
-                from server.api.labeling import load_or_create_key
+                from storage.keyfile import load_or_create_key
 
                 self._key = load_or_create_key(self.key_path)
             return self._key

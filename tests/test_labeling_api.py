@@ -28,17 +28,19 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 from test_storage_helpers import enums, frame
 
-from server.api.labeling import LabelingConfig, LabelingService, VideoClips, cut_clip, load_or_create_key
 from server.app import ServerSettings, create_app
 from server.auth import UserStore
 from server.runtime import RuntimeConfig
 from server.testing import loopback_client
+from storage.clips import VideoClips, cut_clip
 from storage.curate import read_selection_record
 from storage.features import station_features
 from storage.index import open_index, reindex
 from storage.index.adjudication import CuratedSelection
 from storage.index.models import Label, LabelEvent
 from storage.index.reindex import reader_source
+from storage.keyfile import load_or_create_key
+from storage.labeling import LabelingConfig, LabelingService
 from storage.metadata import CollectionMode, EpisodeMetadata
 from storage.reader import DatasetReader
 from storage.writer import DatasetWriter

@@ -15,8 +15,9 @@ import math
 import threading
 from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -34,10 +35,22 @@ from controller.hardware.interfaces import (
 from controller.sim.contact import FingerContact, PadConfig
 from controller.sim.tactile_render import ContactState, GelRenderer, RendererConfig
 from controller.sim.timing import IDEAL_TIMING, StreamTiming
+from controller.sim.world import SimWorld
 from controller.types import Frame
 
-if TYPE_CHECKING:
-    from controller.sim.station import SimStation
+
+class StationCore(Protocol):
+    """What a simulated device needs of the station it belongs to (``SimStation`` is one).
+
+    A protocol, not the class, so that this module does not refer back to ``station`` (which builds
+    these devices).
+    """
+
+    lock: AbstractContextManager[Any]  # held around every world access
+    world: SimWorld
+
+    @property
+    def now_s(self) -> float: ...  # the simulated clock (s)
 
 _SO101_TICK_RAD = 2.0 * math.pi / 4096.0  # STS3215: 4096 ticks per revolution
 _PIPER_JOINT_RES_RAD = math.radians(0.001)  # JointCtrl / feedback unit: 0.001 degree
@@ -68,7 +81,7 @@ class SimFollowerArm(_Connectable):
 
     def __init__(
         self,
-        station: SimStation,
+        station: StationCore,
         joint_limits: JointLimits,
         gripper_limits: GripperLimits,
         feedback_hz: float = 200.0,
@@ -161,7 +174,7 @@ class SimFollowerArm(_Connectable):
 class SimLeaderArm(_Connectable):
     """SO101 leader whose pose is set by a simulated operator (``set_pose``) and read like the bus."""
 
-    def __init__(self, station: SimStation, name: str = "leader") -> None:
+    def __init__(self, station: StationCore, name: str = "leader") -> None:
         super().__init__(name)
         self._station = station
         self._lock = threading.Lock()
@@ -209,7 +222,7 @@ class FrameStream(_Connectable):
 
     def __init__(
         self,
-        station: SimStation,
+        station: StationCore,
         name: str,
         fps: float,
         latency_s: float,
