@@ -409,7 +409,7 @@ def render_html(data: ReportInput) -> str:
         + f"<section id=plot><h2>F_n,min over time</h2>{killer_plot_svg(data.trials, data.band)}</section>"
         + _trials_html(data.trials)
         + f"<section id=sim><h2>Simulator parameters</h2><pre>{sim}</pre>"
-        f"<p>{html.escape(data.sensitivity_note)}</p></section>"
+        f"<pre class=sens>{html.escape(data.sensitivity_note)}</pre></section>"
         + (f"<section id=time><h2>Wall time per step</h2><ul>{steps}</ul></section>" if steps else "")
         + "</body></html>")
 

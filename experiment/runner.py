@@ -443,8 +443,7 @@ class Experiment:
                 fh.write(t.to_json() + "\n")
         walls = {step: (self.record(step) or {}).get("wall_s", 0.0) for step in STEPS[:-1]}
         data = ReportInput(self.plan.name, tuple(trials), band, p1090, simulator=_simulator_params(),
-                           sensitivity_note="Simulator sensitivity: see docs/simulation.md "
-                                            "(benchmarks/sim_sensitivity.py).",
+                           sensitivity_note=_sensitivity_text(),
                            labels_simulated=self._simulated(), step_wall_s=walls,
                            main_seed=self.plan.train.seeds[0])
         path = write_report(data, self.out)
@@ -461,6 +460,25 @@ def _band_json(band: TeacherBand) -> dict[str, Any]:
 
 def _band_from(data: dict[str, Any] | None) -> TeacherBand | None:
     return TeacherBand(**data) if data else None
+
+
+SIMULATION_DOC = Path(__file__).resolve().parent.parent / "docs" / "simulation.md"
+
+
+def _sensitivity_text(doc: Path = SIMULATION_DOC) -> str:
+    """The simulator issue's published sensitivity results (``docs/simulation.md``, "Sensitivity"),
+    quoted into the report so it states them beside the run's figures."""
+    where = "benchmarks/sim_sensitivity.py; docs/simulation.md, section Sensitivity"
+    try:
+        text = doc.read_text(encoding="utf-8")
+    except OSError:
+        return f"Simulator sensitivity: {where} (not found beside this installation)."
+    start = text.find("#### Sensitivity")
+    if start < 0:
+        return f"Simulator sensitivity: {where} (no such section found)."
+    end = text.find("\n#", start + 1)
+    return f"Simulator sensitivity ({where}):\n\n" + text[start + len("#### Sensitivity"):
+                                                             end if end > 0 else None].strip()
 
 
 def _simulator_params() -> dict[str, Any]:

@@ -115,6 +115,8 @@ def test_the_station_serves_the_report_and_its_trial_videos(finished: tuple[Stat
     page = st.client.get(base + "/", headers=st.auth("chief"))
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
     assert "Experiment report: tiny" in page.text and "simulated" in page.text
+    # It states the simulator's parameters and quotes the published sensitivity results.
+    assert "Simulator parameters" in page.text and "| fn_gain |" in page.text
     links = re.findall(r'href="([^"#]+\.mp4)#t=', page.text)
     assert links, "every trial links to its episode's video"
     video = st.client.get(f"{base}/{links[0]}", headers=st.auth("op"))
