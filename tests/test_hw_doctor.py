@@ -70,7 +70,7 @@ path = "/dev/v4l/by-id/usb-missing-wrist-video-index0"
     assert "fix: set [hardware.wrist_camera] path" in out
 
 
-def test_doctor_names_missing_can_and_wrong_baud(tmp_path, capsys):
+def test_doctor_names_missing_can(tmp_path, capsys):
     with FakeServoBus() as servos:
         config = _toml(tmp_path, f"""
 [devices]
@@ -80,15 +80,151 @@ leader = "so101"
 can_name = "can-nonexistent9"
 [hardware.leader.bus]
 port = "{servos.port}"
-baudrate = 500000
-timeout_s = 0.02
+timeout_s = 0.2
 """)
-        # a pty has no baud rate, so every rate "works": the servos answer at the configured one
         assert main(["doctor", "--config", config, "--grab-s", "0.1"]) == 1
     out = capsys.readouterr().out
     assert "[FAIL] follower: CAN interface can-nonexistent9 not found" in out
     assert "ip link set can-nonexistent9 up type can bitrate 1000000" in out
     assert "[ok] leader: 6 servos answered" in out
+
+
+def test_pty_carries_the_baud_rate_the_client_sets():
+    """The baud scan's fake relies on this: a Linux pty master reads back the slave's line speed."""
+    import serial
+
+    from controller.hardware.fakes.servo_bus import pty_line_baud
+
+    with FakeServoBus() as servos:
+        for baud in (115_200, 128_000, 1_000_000):  # 128 000 is a non-standard rate (termios2 BOTHER)
+            port = serial.Serial(servos.port, baud, timeout=0)
+            try:
+                assert pty_line_baud(servos._master) == baud
+            finally:
+                port.close()
+
+
+def test_doctor_baud_scan_finds_the_rate_the_servos_answer_at(tmp_path, capsys):
+    # The servos answer only at 115 200 baud (the pty carries the rate the driver sets).
+    with FakeServoBus(baudrate=115_200) as servos:
+        config = _toml(tmp_path, f"""
+[devices]
+leader = "so101"
+[hardware.leader.bus]
+port = "{servos.port}"
+baudrate = 1000000
+timeout_s = 0.05
+""")
+        assert main(["doctor", "--config", config, "--grab-s", "0.1"]) == 1
+        heard = list(servos.bauds_heard)
+    out = capsys.readouterr().out
+    assert "[FAIL] leader: no servo answered on" in out and "at 1000000 baud" in out
+    assert "fix: the servos answer at 115200 baud: set [hardware.leader.bus] baudrate = 115200" in out
+    # the scan really changed the line rate: configured rate first, then the codes' rates in order
+    assert heard[0] == 1_000_000 and heard[-1] == 115_200 and 500_000 in heard
+
+
+def test_doctor_baud_scan_with_nothing_answering_says_to_power_the_bus(tmp_path, capsys):
+    with FakeServoBus(baudrate=9_600) as servos:  # a rate the STS3215 codes do not have
+        config = _toml(tmp_path, f"""
+[devices]
+leader = "so101"
+[hardware.leader.bus]
+port = "{servos.port}"
+timeout_s = 0.02
+""")
+        assert main(["doctor", "--config", config, "--grab-s", "0.1"]) == 1
+    out = capsys.readouterr().out
+    assert "no servo answered" in out and "power the servo bus" in out
+
+
+def _ip_json(name: str, state: str, bitrate: int | None, kind: str = "can") -> str:
+    """``ip -details -json link show NAME`` as iproute2 prints it for a SocketCAN adapter
+    (trimmed to the fields the doctor reads plus their neighbours)."""
+    info_data: dict = {"ctrlmode": [], "state": state, "berr_counter": {"tx": 0, "rx": 0}, "restart_ms": 0}
+    if bitrate is not None:
+        info_data["bittiming"] = {"bitrate": bitrate, "sample_point": "0.875", "tq": 125,
+                                  "prop_seg": 6, "phase_seg1": 7, "phase_seg2": 2, "sjw": 1, "brp": 10}
+    return json.dumps([{"ifindex": 5, "ifname": name, "flags": ["NOARP", "UP", "LOWER_UP", "ECHO"],
+                        "mtu": 16, "qdisc": "pfifo_fast", "operstate": "UP", "link_type": "can",
+                        "linkinfo": {"info_kind": kind, "info_data": info_data}}])
+
+
+def _can_view(tmp_path, interfaces: dict[str, tuple[str, str, int | None]]):
+    """A /sys/class/net tree (``type`` 280 = ARPHRD_CAN, ``operstate``) beside an Ethernet port,
+    and recorded ``ip`` output per interface."""
+    from controller.hardware.doctor import CanSystemView
+
+    root = tmp_path / "sys-class-net"
+    (root / "eth0").mkdir(parents=True)
+    (root / "eth0" / "type").write_text("1\n")
+    (root / "eth0" / "operstate").write_text("up\n")
+    for name, (operstate, _, _) in interfaces.items():
+        (root / name).mkdir()
+        (root / name / "type").write_text("280\n")
+        (root / name / "operstate").write_text(operstate + "\n")
+    calls: list[str] = []
+
+    def ip_details(name: str) -> str:
+        calls.append(name)
+        _, state, bitrate = interfaces[name]
+        return _ip_json(name, state, bitrate)
+
+    return CanSystemView(sys_class_net=root, ip_details=ip_details), calls
+
+
+def _follower_config(tmp_path):
+    return load_station_config(_toml(tmp_path, """
+[devices]
+follower = "piper"
+[hardware.follower]
+can_name = "can0"
+"""))
+
+
+def _doctor_lines(config, view) -> str:
+    inventory, checks = run_doctor(config, grab_s=0.1, can_view=view)
+    return "\n".join(inventory + [line for c in checks for line in c.lines()])
+
+
+def test_doctor_can_missing_can0_lists_what_is_there(tmp_path):
+    view, _ = _can_view(tmp_path, {"can1": ("up", "ERROR-ACTIVE", 1_000_000)})
+    out = _doctor_lines(_follower_config(tmp_path), view)
+    assert "CAN interfaces: can1 (up, ERROR-ACTIVE, 1000000 bit/s)" in out  # eth0 is not CAN
+    assert "[FAIL] follower: CAN interface can0 not found (present: can1)" in out
+    assert ("fix: plug in the Piper's USB-CAN adapter, then sudo ip link set can0 up type can bitrate "
+            "1000000 (or piper_sdk's can_activate.sh)") in out
+
+
+def test_doctor_can_interface_down(tmp_path):
+    view, _ = _can_view(tmp_path, {"can0": ("down", "STOPPED", 1_000_000)})
+    out = _doctor_lines(_follower_config(tmp_path), view)
+    assert "[FAIL] follower: can0 is down" in out
+    assert "fix: sudo ip link set can0 up type can bitrate 1000000" in out
+
+
+def test_doctor_can_wrong_bitrate(tmp_path):
+    view, calls = _can_view(tmp_path, {"can0": ("up", "ERROR-ACTIVE", 500_000)})
+    out = _doctor_lines(_follower_config(tmp_path), view)
+    assert "can0" in calls
+    assert "[FAIL] follower: can0 runs at 500000 bit/s, the Piper at 1 Mbit/s" in out
+    assert "fix: sudo ip link set can0 down; sudo ip link set can0 up type can bitrate 1000000" in out
+
+
+def test_doctor_can_bus_off_and_error_passive(tmp_path):
+    view, _ = _can_view(tmp_path, {"can0": ("up", "BUS-OFF", 1_000_000)})
+    out = _doctor_lines(_follower_config(tmp_path), view)
+    assert "[FAIL] follower: can0 is bus-off" in out and "restart-ms 100" in out and "termination" in out
+    view, _ = _can_view(tmp_path / "b", {"can0": ("up", "ERROR-PASSIVE", 1_000_000)})
+    out = _doctor_lines(_follower_config(tmp_path), view)
+    assert "[FAIL] follower: can0 is error-passive" in out and "fix: check termination" in out
+
+
+def test_parse_ip_can_details_of_unparsable_output_is_empty():
+    from controller.hardware.doctor import parse_ip_can_details
+
+    assert parse_ip_can_details("") == {} and parse_ip_can_details("Device \"can0\" does not exist.") == {}
+    assert parse_ip_can_details(_ip_json("vcan0", "", None, kind="vcan"))["bitrate"] is None
 
 
 def test_calibrate_leader_saves_the_per_device_file(tmp_path, capsys):

@@ -16,6 +16,7 @@ import os
 import shutil
 import subprocess
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,32 +50,56 @@ def serial_ports() -> list[str]:
     return ports
 
 
-def can_interfaces() -> list[dict[str, Any]]:
-    """SocketCAN interfaces (``/sys/class/net/*/type`` 280) with state and bitrate when known."""
-    out = []
-    for net in sorted(Path("/sys/class/net").glob("*")):
-        try:
-            if (net / "type").read_text().strip() != "280":
-                continue
-            operstate = (net / "operstate").read_text().strip()
-        except OSError:
-            continue
-        info: dict[str, Any] = {"name": net.name, "operstate": operstate}
-        info.update(_ip_can_details(net.name))
-        out.append(info)
-    return out
-
-
-def _ip_can_details(name: str) -> dict[str, Any]:
+def ip_details_json(name: str) -> str:
+    """``ip -details -json link show NAME`` (iproute2), or "" when ``ip`` is missing or fails."""
     if shutil.which("ip") is None:
-        return {}
+        return ""
     try:
-        raw = subprocess.run(["ip", "-details", "-json", "link", "show", name], capture_output=True,
-                             text=True, timeout=2.0, check=False).stdout
-        data = json.loads(raw)[0].get("linkinfo", {}).get("info_data", {})
-    except (OSError, ValueError, IndexError, subprocess.SubprocessError):
+        return subprocess.run(["ip", "-details", "-json", "link", "show", name], capture_output=True,
+                              text=True, timeout=2.0, check=False).stdout
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+@dataclass(frozen=True, slots=True)
+class CanSystemView:
+    """Where the CAN inventory comes from: ``/sys/class/net`` and ``ip -details -json link``.
+    Injected in tests with a directory tree and recorded ``ip`` output."""
+
+    sys_class_net: Path = Path("/sys/class/net")
+    ip_details: Callable[[str], str] = ip_details_json
+
+    def interfaces(self) -> list[dict[str, Any]]:
+        """SocketCAN interfaces (``type`` 280, ARPHRD_CAN) with operstate, controller state and
+        bitrate when ``ip`` reports them."""
+        out = []
+        for net in sorted(self.sys_class_net.glob("*")):
+            try:
+                if (net / "type").read_text().strip() != "280":
+                    continue
+                operstate = (net / "operstate").read_text().strip()
+            except OSError:
+                continue
+            info: dict[str, Any] = {"name": net.name, "operstate": operstate}
+            info.update(parse_ip_can_details(self.ip_details(net.name)))
+            out.append(info)
+        return out
+
+
+def parse_ip_can_details(raw: str) -> dict[str, Any]:
+    """``state`` (ERROR-ACTIVE, ERROR-PASSIVE, BUS-OFF…), ``bitrate`` and ``kind`` (can, vcan)
+    from iproute2's JSON; {} when it does not parse."""
+    try:
+        link = json.loads(raw)[0].get("linkinfo", {})
+    except (ValueError, IndexError, AttributeError):
         return {}
-    return {"state": data.get("state"), "bitrate": (data.get("bittiming") or {}).get("bitrate")}
+    data = link.get("info_data") or {}
+    return {"kind": link.get("info_kind"), "state": data.get("state"),
+            "bitrate": (data.get("bittiming") or {}).get("bitrate")}
+
+
+def can_interfaces(view: CanSystemView | None = None) -> list[dict[str, Any]]:
+    return (view or CanSystemView()).interfaces()
 
 
 def cameras() -> list[str]:
@@ -149,15 +174,15 @@ def check_leader(config: StationConfig) -> list[Check]:
     return checks
 
 
-def check_follower(config: StationConfig) -> list[Check]:
+def check_follower(config: StationConfig, can_view: CanSystemView | None = None) -> list[Check]:
     from controller.hardware.piper import PiperFollower
 
     cfg = config.hardware.follower
     if cfg.bustype == "socketcan":
-        ifaces = {i["name"]: i for i in can_interfaces()}
+        ifaces = {i["name"]: i for i in can_interfaces(can_view)}
         iface = ifaces.get(cfg.can_name)
-        activate = (f"sudo ip link set {cfg.can_name} up type can bitrate 1000000 "
-                    "(or piper_sdk's can_activate.sh)")
+        up = f"sudo ip link set {cfg.can_name} up type can bitrate 1000000"
+        activate = f"{up} (or piper_sdk's can_activate.sh)"
         if iface is None:
             return [Check("follower", False, f"CAN interface {cfg.can_name} not found "
                           f"(present: {', '.join(ifaces) or 'none'})",
@@ -168,8 +193,13 @@ def check_follower(config: StationConfig) -> list[Check]:
             detail = f"{cfg.can_name} runs at {iface['bitrate']} bit/s, the Piper at 1 Mbit/s"
             return [Check("follower", False, detail, f"sudo ip link set {cfg.can_name} down; {activate}")]
         if iface.get("state") == "BUS-OFF":
-            fix = f"check termination and wiring, then sudo ip link set {cfg.can_name} down; {activate}"
+            fix = (f"check termination (120 Ω at each end) and wiring, then sudo ip link set {cfg.can_name} "
+                   f"down; {up} restart-ms 100 (the kernel then recovers from bus-off by itself)")
             return [Check("follower", False, f"{cfg.can_name} is bus-off", fix)]
+        if iface.get("state") == "ERROR-PASSIVE":
+            fix = "check termination (120 Ω at each end), the cable and that the arm is powered"
+            return [Check("follower", False, f"{cfg.can_name} is error-passive (frames are not acknowledged)",
+                          fix)]
     follower = PiperFollower(cfg, config.joint_limits, config.gripper_limits)
     try:
         follower.connect()
@@ -239,21 +269,22 @@ def check_camera(name: str, config: StationConfig, grab_s: float = 1.0,
 
 
 def run_doctor(config: StationConfig, grab_s: float = 1.0,
-               capture_factories: dict[str, Any] | None = None) -> tuple[list[str], list[Check]]:
+               capture_factories: dict[str, Any] | None = None,
+               can_view: CanSystemView | None = None) -> tuple[list[str], list[Check]]:
     """(inventory lines, checks of the configured real devices); ``capture_factories`` replace
-    ``cv2.VideoCapture`` per camera (tests)."""
+    ``cv2.VideoCapture`` per camera and ``can_view`` the system's CAN view (tests)."""
     inventory = ["serial ports: " + (", ".join(serial_ports()) or "none"),
                  "CAN interfaces: " + (", ".join(
                      f"{i['name']} ({i['operstate']}" + (f", {i['state']}" if i.get("state") else "")
                      + (f", {i['bitrate']} bit/s" if i.get("bitrate") else "") + ")"
-                     for i in can_interfaces()) or "none"),
+                     for i in can_interfaces(can_view)) or "none"),
                  "cameras: " + (", ".join(cameras()) or "none")]
     checks: list[Check] = []
     devices = config.devices
     if devices.leader is Backend.SO101:
         checks += check_leader(config)
     if devices.follower is Backend.PIPER:
-        checks += check_follower(config)
+        checks += check_follower(config, can_view)
     for name in ("front_camera", "wrist_camera", "tactile_left", "tactile_right"):
         if getattr(devices, name) is not Backend.SIM:
             checks += check_camera(name, config, grab_s, (capture_factories or {}).get(name))

@@ -5,13 +5,20 @@ A thread reads instruction packets from the pty master with the same codec rules
 (``Present = Actual − Homing_Offset``) and answers PING, READ, WRITE, SYNC_READ (one status packet
 per servo, in order) and SYNC_WRITE (no reply). Fault switches: ``unplugged`` (silence), ``corrupt``
 (the next N replies carry a wrong checksum), ``silent_ids`` (servos that never answer).
+
+Baud rate: a Linux pty carries the line speed the client sets (pyserial's ``TCSETS2``) to the master
+side, where ``TCGETS2`` reads it back. With ``baudrate`` set, the servos answer only when the port
+is opened at that rate, like servos that see garbage at any other rate; ``None`` answers at any.
 """
 
 from __future__ import annotations
 
+import array
 import contextlib
+import fcntl
 import os
 import select
+import termios
 import threading
 import tty
 from dataclasses import dataclass, field
@@ -67,12 +74,36 @@ class FakeServo:
                 self.registers[name] = raw
 
 
+_TCGETS2 = 0x802C542A
+"""Linux ``_IOR('T', 0x2A, struct termios2)``, the ioctl pyserial's custom-baud path pairs with."""
+_TERMIOS_SPEEDS = {getattr(termios, name): int(name[1:]) for name in dir(termios)
+                   if name.startswith("B") and name[1:].isdigit()}
+
+
+def pty_line_baud(fd: int) -> int | None:
+    """The baud rate set on a pty (either side), or None when it cannot be read."""
+    buf = array.array("i", [0] * 64)
+    try:
+        fcntl.ioctl(fd, _TCGETS2, buf)
+        return int(buf[10])  # termios2.c_ospeed
+    except OSError:
+        pass
+    try:
+        return _TERMIOS_SPEEDS.get(termios.tcgetattr(fd)[5])
+    except termios.error:
+        return None
+
+
 class FakeServoBus:
     """Six STS3215 servos (ids 1..6 by default) on a pty; ``port`` is the path the driver opens."""
 
-    def __init__(self, ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6), reply_delay_s: float = 0.0) -> None:
+    def __init__(self, ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6), reply_delay_s: float = 0.0,
+                 baudrate: int | None = None) -> None:
         self.servos = {sid: FakeServo(sid) for sid in ids}
         self.reply_delay_s = reply_delay_s
+        self.baudrate = baudrate
+        self.bauds_heard: list[int | None] = []
+        """The line rate of every request (what a baud scan tried, in order)."""
         self.unplugged = False
         self.corrupt = 0
         self.silent_ids: set[int] = set()
@@ -139,6 +170,11 @@ class FakeServoBus:
     def _answer(self, servo_id: int, instruction: int, params: bytes) -> None:
         with self.lock:
             self.requests += 1
+            line_baud = pty_line_baud(self._master)
+            if not self.bauds_heard or self.bauds_heard[-1] != line_baud:
+                self.bauds_heard.append(line_baud)
+            if self.baudrate is not None and line_baud != self.baudrate:
+                return  # at another rate the servos see framing errors, not a packet
             if instruction == Instruction.SYNC_READ and servo_id == BROADCAST_ID:
                 addr, size, ids = params[0], params[1], params[2:]
                 for sid in ids:
