@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
+import threading
 import time
 
+import can
 import pytest
 
 from controller.hardware.fakes.piper_firmware import FakePiperFirmware
@@ -18,6 +21,7 @@ from controller.hardware.interfaces import (
     JointLimits,
 )
 from controller.hardware.piper import PiperFollower, PiperFollowerConfig
+from controller.hardware.piper.follower import PORTS
 
 _channels = itertools.count()
 
@@ -124,3 +128,164 @@ def test_no_arm_on_the_bus_fails_connect_with_the_reason():
     )
     with pytest.raises(DeviceError, match=r"no feedback frames .*is the arm powered"):
         follower.connect()
+
+
+# --- CAN errors, bus-off, send failures (python-can virtual bus with adapter faults) -----------------
+
+
+@pytest.fixture()
+def faulty_arm():
+    """python-can's virtual bus whose sends fail and whose ``state`` changes when the fake firmware
+    says so (fakes.can_bus); the SDK opens its buses exactly as on SocketCAN."""
+    channel = f"piper-fault-{next(_channels)}-{time.monotonic_ns()}"
+    firmware = FakePiperFirmware(channel, adapter_faults=True)
+    follower = PiperFollower(
+        PiperFollowerConfig(can_name=channel, bustype="virtual", judge_flag=False),
+        JointLimits(), GripperLimits(),
+    )
+    follower.connect()
+    yield firmware, follower
+    follower.close()
+    firmware.close()
+
+
+def _fault_latency_s(follower, timeout_s=2.0) -> float:
+    """Seconds until ``read_state`` raises (the loop calls it every 40 ms tick)."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        try:
+            follower.read_state()
+        except DeviceError:
+            return time.monotonic() - t0
+        time.sleep(0.002)
+    return math.inf
+
+
+def test_bus_off_error_frame_faults_at_once_and_blocks_commands_but_not_the_estop(faulty_arm):
+    firmware, follower = faulty_arm
+    follower.enable()
+    follower.command_gripper(40.0, 0.5)
+    assert follower.can_fault() is None
+    firmware.bus_off()
+    # well inside two 25 Hz ticks, long before the 100 ms feedback timeout could notice
+    assert _fault_latency_s(follower) < 0.08
+    with pytest.raises(DeviceError, match="bus-off"):
+        follower.read_state()
+    with pytest.raises(DeviceError, match="cannot command the gripper: CAN bus-off"):
+        follower.command_gripper(10.0, 0.5)
+    follower.emergency_stop()  # still tried: an e-stop is never refused by the driver
+    firmware.recover()  # the kernel's restart-ms brought the controller back
+    follower.reconnect()
+    assert follower.can_fault() is None and follower.read_state().joints_rad[1] == pytest.approx(
+        math.radians(90.0))
+
+
+def test_error_passive_and_interface_bus_state_fault(faulty_arm):
+    firmware, follower = faulty_arm
+    firmware.error_passive()
+    assert _fault_latency_s(follower) < 0.08
+    assert "error-passive" in follower.can_fault()
+    firmware.recover()
+    follower.reconnect()
+    assert follower.can_fault() is None
+    # an interface that reports its state (PCAN, Kvaser) without any error frame
+    firmware.adapter.state = can.BusState.ERROR
+    with pytest.raises(DeviceError, match=r"bus state ERROR"):
+        follower.read_state()
+    firmware.adapter.state = can.BusState.ACTIVE
+    follower.reconnect()
+    follower.read_state()
+
+
+def test_failed_sends_fault_the_follower(faulty_arm):
+    firmware, follower = faulty_arm
+    follower.enable()
+    firmware.refuse_sends()
+    follower.command_gripper(30.0, 0.5)  # the SDK swallows the CanError; the health sees its status
+    with pytest.raises(DeviceError, match=r"could not be sent \(SEND_MESSAGE_FAILED\)"):
+        follower.read_state()
+    firmware.refuse_sends(False)
+    follower.reconnect()
+    follower.enable()
+    follower.command_gripper(30.0, 0.5)
+    assert _wait(lambda: firmware.gripper_commands and firmware.gripper_commands[-1][0] == 30_000)
+
+
+def test_a_burst_of_bus_errors_faults_a_few_do_not(faulty_arm):
+    firmware, follower = faulty_arm
+    firmware.error_frames(3)
+    time.sleep(0.1)
+    follower.read_state()
+    assert follower.can_fault() is None
+    firmware.error_frames(30)
+    assert _fault_latency_s(follower) < 0.5
+    assert "CAN error frames within 1 s" in follower.can_fault()
+
+
+# --- one port per CAN name: reconnects and two stations in one process -------------------------------
+
+
+def test_reopening_a_dead_port_leaks_no_threads_or_buses(arm):
+    from can.interfaces import virtual
+
+    firmware, follower = arm
+    follower.config = dataclasses.replace(follower.config, connect_timeout_s=0.3)
+    channel = firmware.channel
+    buses_before = len(virtual.channels[channel])
+    threads_before = threading.active_count()
+    for _ in range(3):
+        firmware.silent = True
+        time.sleep(0.15)
+        with pytest.raises(DeviceError):
+            follower.read_state()
+        firmware.silent = False
+        follower.reconnect()  # feedback flows again: the port is kept
+        follower.read_state()
+        # the arm stays away past the reconnect's wait: the port is closed and reopened, then given up
+        firmware.silent = True
+        time.sleep(0.15)
+        with pytest.raises(DeviceError, match=r"no feedback frames .* after reopening"):
+            follower.reconnect()
+        assert not follower.connected and PORTS.holder(channel) is None
+        firmware.silent = False
+        follower.connect()  # one click later: the fresh bus serves
+        follower.read_state()
+    assert len(virtual.channels[channel]) == buses_before  # the old SDK buses were shut down
+    assert threading.active_count() <= threads_before + 1
+
+
+def test_two_stations_share_no_port_state():
+    from controller.hardware.piper.follower import PiperPorts
+
+    ports = PiperPorts()
+    names = [f"piper-two-{k}-{time.monotonic_ns()}" for k in range(2)]
+    firmwares = [FakePiperFirmware(n) for n in names]
+    try:
+        def follower(name):
+            return PiperFollower(PiperFollowerConfig(can_name=name, bustype="virtual", judge_flag=False),
+                                 JointLimits(), GripperLimits(), ports=ports)
+
+        a, b = follower(names[0]), follower(names[1])
+        a.connect()
+        b.connect()
+        a.enable()
+        a.command_gripper(20.0, 0.5)
+        assert _wait(lambda: firmwares[0].gripper_commands and firmwares[0].gripper_commands[-1][0] == 20_000)
+        assert not firmwares[1].gripper_commands  # b's arm heard nothing
+        firmwares[1].silent = True
+        time.sleep(0.15)
+        with pytest.raises(DeviceError):
+            b.read_state()
+        a.read_state()  # a's port is untouched by b's fault
+        # a second follower on the same arm is refused while the first holds it
+        a2 = follower(names[0])
+        with pytest.raises(DeviceError, match="already used by another follower"):
+            a2.connect()
+        a.close()
+        a2.connect()  # released by close: the next station takes the same open port
+        assert a2.read_state().joints_rad[1] == pytest.approx(math.radians(90.0))
+        a2.close()
+        b.close()
+    finally:
+        for fw in firmwares:
+            fw.close()

@@ -5,25 +5,39 @@ and speed, 0x155–0x157 joint targets (big-endian int32 pairs, 0.001°), 0x159 
 0.001 mm, uint16 0.001 N·m, code), 0x471 motor enable — moves its joints towards the targets at
 the commanded speed share, and answers at ``feedback_hz`` with 0x2A1 status, 0x2A5–0x2A7 joints,
 0x2A8 gripper and (every fifth cycle) 0x261–0x266 low-speed info carrying the driver-enable bit.
-``silent`` stops all feedback (an unplugged cable or bus-off as the SDK sees it).
+``silent`` stops all feedback (an unplugged cable as the SDK sees it).
+
+CAN faults (``adapter_faults=True``: the host's buses on this channel get a faulty adapter,
+``fakes.can_bus``): ``bus_off``
+sends the SocketCAN bus-off error frame, goes silent, fails the host's sends and sets ``bus.state``
+ERROR; ``error_passive`` sends the controller error frame with the tx-passive bit and sets PASSIVE;
+``refuse_sends`` fails the host's sends alone; ``error_frames`` sends bus-error frames;
+``recover`` is the kernel's restart (the "restarted" error frame) with feedback back.
 """
 
 from __future__ import annotations
 
+import contextlib
 import struct
 import threading
 import time
 
 import can
 
+from controller.hardware.fakes.can_bus import ChannelFaults, adapter_faults
+
 JOINT_MAX_SPEED_MDEG_S = 180_000.0
 """Joint speed at ``speed_pct = 100`` (180°/s; the order of the Piper's rated joint speeds)."""
 GRIPPER_SPEED_UM_S = 100_000.0
 
 
+_adapter_faults = adapter_faults
+
+
 class FakePiperFirmware:
     def __init__(self, channel: str, feedback_hz: float = 200.0,
-                 initial_joints_mdeg: tuple[int, ...] = (0, 90_000, -85_000, 0, 0, 0)) -> None:
+                 initial_joints_mdeg: tuple[int, ...] = (0, 90_000, -85_000, 0, 0, 0),
+                 adapter_faults: bool = False) -> None:
         self.channel = channel
         self.period_s = 1.0 / feedback_hz
         self.lock = threading.Lock()
@@ -45,14 +59,56 @@ class FakePiperFirmware:
         self.object_width_um: float | None = None
         """A rigid object between the fingers: the gripper stops at this width and reports effort."""
         self._bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self._fault_context = contextlib.ExitStack()
+        self._faults: ChannelFaults | None = None
+        if adapter_faults:
+            self._faults = self._fault_context.enter_context(_adapter_faults(channel, self._bus))
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="fake-piper", daemon=True)
         self._thread.start()
+
+    # --- CAN faults (linux/can/error.h classes; data[1] controller detail, data[6..7] counters) -----
+
+    def send_error_frame(self, error_class: int, controller: int = 0, tx_errors: int = 0,
+                         rx_errors: int = 0) -> None:
+        data = bytes((0, controller, 0, 0, 0, 0, min(tx_errors, 255), min(rx_errors, 255)))
+        self._bus.send(can.Message(arbitration_id=error_class, data=data, is_error_frame=True,
+                                   is_extended_id=False))
+
+    @property
+    def adapter(self) -> ChannelFaults:
+        if self._faults is None:
+            raise RuntimeError("construct the firmware with adapter_faults=True to inject adapter faults")
+        return self._faults
+
+    def bus_off(self) -> None:
+        with self.lock:
+            self.silent = True
+        self.adapter.tx_fails, self.adapter.state = True, can.BusState.ERROR
+        self.send_error_frame(0x040, tx_errors=255)
+
+    def error_passive(self) -> None:
+        self.adapter.state = can.BusState.PASSIVE
+        self.send_error_frame(0x004, controller=0x20, tx_errors=128)
+
+    def refuse_sends(self, refuse: bool = True) -> None:
+        self.adapter.tx_fails = refuse
+
+    def error_frames(self, count: int) -> None:
+        for _ in range(count):
+            self.send_error_frame(0x080 | 0x008)  # bus error, protocol violation
+
+    def recover(self) -> None:
+        self.adapter.tx_fails, self.adapter.state = False, can.BusState.ACTIVE
+        self.send_error_frame(0x100)
+        with self.lock:
+            self.silent = False
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(1.0)
         self._bus.shutdown()
+        self._fault_context.close()
 
     def __enter__(self) -> FakePiperFirmware:
         return self

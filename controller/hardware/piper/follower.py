@@ -6,16 +6,27 @@ than ``feedback_timeout_s`` — unplugged adapter, CAN bus-off, arm powered down
 ``DeviceError`` so the station faults instead of acting on a frozen reading. Units: the SDK takes
 and reports joints in 0.001°, the gripper opening in 0.001 mm and its effort in 0.001 N·m.
 
-The SDK caches one interface per CAN name (singleton, hardware.md §2.1); its port stays open for the
-process and every connect or reconnect reuses it while feedback flows.
+CAN errors: ``CanHealth`` hooks the SDK's port to see error frames (bus-off, error-passive, bursts
+of bus errors), failed sends and python-can's ``bus.state``; any of them latches a device fault that
+``read_state`` and every command raise at once, until ``reconnect``.
+
+The SDK caches one interface per CAN name for the whole process (a class-level singleton,
+hardware.md §2.1), so ``PiperPorts`` keeps one port per CAN name: it stays open after ``close`` and
+is reused by the next connect, and only one follower at a time may hold it (two stations in one
+process on the same arm are refused; on different CAN names they are independent). A reconnect
+reuses the port while feedback flows, else closes it, waits for the SDK's reader thread to leave and
+opens a fresh bus, so nothing accumulates across reconnects.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 from controller.hardware.interfaces import (
     DeviceError,
@@ -26,6 +37,7 @@ from controller.hardware.interfaces import (
     NotConnectedError,
     check_joint_count,
 )
+from controller.hardware.piper.can_health import CanHealth
 from controller.hardware.piper.config import PiperFollowerConfig
 
 MILLIDEG_PER_RAD = 180_000.0 / math.pi
@@ -37,10 +49,90 @@ _GRIPPER_ENABLE = 0x01
 _GRIPPER_DISABLE = 0x00
 ARM_STATUS_ESTOP = 0x01
 
-_OPEN_PORTS: dict[str, object] = {}
-"""CAN name → the SDK interface whose port is open in this process. piper_sdk keeps one interface
-per CAN name, and its reader thread blocks in ``recv()`` without a timeout, so a port closed and
-reopened can be left without a reader: the port is opened once and shared by every connect."""
+
+
+@dataclass
+class _Port:
+    piper: Any
+    health: CanHealth
+    holder: object | None = None
+
+
+class PiperPorts:
+    """The process's open Piper ports, one per CAN name, mirroring piper_sdk's per-name singleton."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._ports: dict[str, _Port] = {}
+
+    def acquire(self, holder: object, config: PiperFollowerConfig, device: str) -> _Port:
+        """The port for ``config.can_name``, opened if needed and held by ``holder``."""
+        with self._lock:
+            port = self._ports.get(config.can_name)
+            if port is not None and port.holder is not None and port.holder is not holder:
+                raise DeviceError(device, f"CAN interface {config.can_name!r} is already used by another "
+                                  "follower in this process (one station per arm)")
+            if port is None:
+                port = _Port(_open_sdk_port(config, device), CanHealth(config.max_error_frames_per_s))
+                self._ports[config.can_name] = port
+            port.health.attach(port.piper.GetCanBus())
+            port.holder = holder
+            return port
+
+    def release(self, holder: object, can_name: str) -> None:
+        with self._lock:
+            port = self._ports.get(can_name)
+            if port is not None and port.holder is holder:
+                port.holder = None
+
+    def reopen(self, holder: object, config: PiperFollowerConfig, device: str) -> _Port:
+        """Close the bus under ``config.can_name`` and open a fresh one (a dead adapter)."""
+        with self._lock:
+            port = self._ports.pop(config.can_name, None)
+        if port is not None:
+            _close_sdk_port(port.piper)
+        return self.acquire(holder, config, device)
+
+    def holder(self, can_name: str) -> object | None:
+        port = self._ports.get(can_name)
+        return None if port is None else port.holder
+
+
+PORTS = PiperPorts()
+"""The process's ports: piper_sdk's own singleton is process-wide, so this is too."""
+
+
+def _open_sdk_port(config: PiperFollowerConfig, device: str) -> Any:
+    from piper_sdk import C_PiperInterface_V2
+
+    try:
+        piper = C_PiperInterface_V2(config.can_name, judge_flag=config.judge_flag, can_auto_init=False)
+        _join_sdk_reader(piper)  # a reader left from a closed port must not serve the new bus
+        piper.CreateCanBus(config.can_name, bustype=config.bustype, judge_flag=config.judge_flag)
+        piper.ConnectPort(can_init=False, piper_init=False)
+    except Exception as exc:  # the SDK raises ConnectionError / ValueError / OSError
+        raise DeviceError(device, f"cannot open CAN interface {config.can_name!r}: {exc}") from exc
+    return piper
+
+
+def _close_sdk_port(piper: Any) -> None:
+    with contextlib.suppress(Exception):  # closing a dead bus must not raise
+        piper.DisconnectPort()
+    _join_sdk_reader(piper)
+
+
+def _join_sdk_reader(piper: Any, timeout_s: float = 2.0) -> None:
+    """Wait for the SDK's ReadCan thread of a disconnected port to leave (≤ its 1 s ``recv``).
+
+    piper_sdk 0.6.2's ``DisconnectPort`` means to join it but tests ``hasattr(self, 'can_deal_th')``,
+    the unmangled name, so it never does; and ``ConnectPort`` starts a new reader only if the old one
+    is dead. Without this join a reopen races the old reader's exit and can be left with none.
+    """
+    if piper.get_connect_status():
+        return
+    reader = getattr(piper, "_C_PiperInterface_V2__can_deal_th", None)
+    if isinstance(reader, threading.Thread) and reader.is_alive():
+        reader.join(timeout_s)
 
 
 class PiperFollower:
@@ -52,6 +144,7 @@ class PiperFollower:
         name: str = "follower",
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
+        ports: PiperPorts | None = None,
     ) -> None:
         config.validate()
         joint_limits.validate()
@@ -62,7 +155,9 @@ class PiperFollower:
         self.name = name
         self._clock = clock
         self._wall = wall  # CAN frame timestamps are wall-clock (SocketCAN, python-can virtual)
-        self._piper = None
+        self._ports = ports if ports is not None else PORTS
+        self._piper: Any = None
+        self._health: CanHealth | None = None
         self._enabled = False
         self._estopped = False
 
@@ -73,50 +168,70 @@ class PiperFollower:
         return self._piper is not None
 
     def connect(self) -> None:
-        """Open the CAN port, start the SDK's reader thread and wait for the first feedback."""
-        from piper_sdk import C_PiperInterface_V2
-
+        """Open (or take over) the CAN port, start the SDK's reader and wait for the first feedback."""
         if self._piper is not None:
             return
         cfg = self.config
-        piper = _OPEN_PORTS.get(cfg.can_name)
-        if piper is None:
-            try:
-                piper = C_PiperInterface_V2(cfg.can_name, judge_flag=cfg.judge_flag, can_auto_init=False)
-                piper.CreateCanBus(cfg.can_name, bustype=cfg.bustype, judge_flag=cfg.judge_flag)
-                piper.ConnectPort(can_init=False, piper_init=False)
-            except Exception as exc:  # the SDK raises ConnectionError / ValueError / OSError
-                raise DeviceError(self.name, f"cannot open CAN interface {cfg.can_name!r}: {exc}") from exc
-            _OPEN_PORTS[cfg.can_name] = piper
-        self._piper = piper
-        if not self._wait_for_feedback():
-            self._piper = None
-            self._reopen_port_next_time()
-            raise DeviceError(
-                self.name,
-                f"no feedback frames on {cfg.can_name} within {cfg.connect_timeout_s:g} s "
-                "(is the arm powered and the CAN cable on the arm's port?)",
-            )
+        port = self._ports.acquire(self, cfg, self.name)
+        self._attach(port)
+        if port.health.fault() is not None or not self._wait_for_feedback():
+            # A bus that is dead or faulted from before: a fresh bus once, then give up.
+            port = self._ports.reopen(self, cfg, self.name)
+            self._attach(port)
+            port.health.reset()
+            if not self._wait_for_feedback():
+                self._detach()
+                raise DeviceError(
+                    self.name,
+                    f"no feedback frames on {cfg.can_name} within {cfg.connect_timeout_s:g} s "
+                    "(is the arm powered and the CAN cable on the arm's port?)",
+                )
+        fault = self._health.fault() if self._health is not None else None
+        if fault is not None:
+            self._detach()
+            raise DeviceError(self.name, f"{fault} on {cfg.can_name}")
+        piper = self._piper
         self._enabled = all(piper.GetArmEnableStatus())
         self._estopped = piper.GetArmStatus().arm_status.arm_status == ARM_STATUS_ESTOP
 
-    def close(self) -> None:
-        """Stop using the arm. The SDK's CAN port stays open for this process (see ``_OPEN_PORTS``)."""
+    def _attach(self, port: _Port) -> None:
+        self._piper = port.piper
+        self._health = port.health
+
+    def _detach(self) -> None:
         self._enabled = False
         self._piper = None
+        self._health = None
+        self._ports.release(self, self.config.can_name)
+
+    def close(self) -> None:
+        """Stop using the arm and let another follower take the port. The SDK's CAN port stays open
+        for this process (``PiperPorts``)."""
+        self._detach()
 
     def reconnect(self) -> None:
-        """After a fault: keep the SDK's port when feedback flows again (cable back, bus-off
-        recovered by the kernel's ``restart-ms``), else reopen it. The arm comes back disabled."""
+        """After a fault: clear the CAN health latch and keep the SDK's port when feedback flows
+        again with no new CAN error (cable back, bus-off recovered by the kernel's ``restart-ms``),
+        else reopen it. The arm comes back disabled (``enable()`` re-sends the mode frames)."""
         if self._piper is None:
             self.connect()
             return
-        if self._wait_for_feedback():
-            self._enabled = False  # enable() again (arming) re-sends the mode frames
+        self._health.reset()
+        self._enabled = False
+        if self._wait_for_feedback() and self._health.fault() is None:
             return
-        self._piper = None
-        self._reopen_port_next_time()
-        self.connect()
+        self._detach()
+        port = self._ports.reopen(self, self.config, self.name)
+        self._attach(port)
+        port.health.reset()
+        if not self._wait_for_feedback():
+            self._detach()
+            raise DeviceError(self.name, f"no feedback frames on {self.config.can_name} after reopening it "
+                              "(is the arm powered and the CAN cable on the arm's port?)")
+        fault = self._health.fault()
+        if fault is not None:
+            self._detach()
+            raise DeviceError(self.name, f"{fault} on {self.config.can_name}")
 
     def _wait_for_feedback(self) -> bool:
         deadline = self._clock() + self.config.connect_timeout_s
@@ -126,16 +241,16 @@ class PiperFollower:
             time.sleep(0.005)
         return False
 
-    def _reopen_port_next_time(self) -> None:
-        """Drop the process's port for this CAN name (a dead adapter): the next connect opens a new bus."""
-        piper = _OPEN_PORTS.pop(self.config.can_name, None)
-        if piper is not None:
-            with contextlib.suppress(Exception):  # closing a dead bus must not raise
-                piper.DisconnectPort()
+    def can_fault(self) -> str | None:
+        """The latched CAN fault (bus-off, error-passive, error-frame burst, failed send) or None."""
+        return None if self._health is None else self._health.fault()
 
-    def _sdk(self, action: str):
+    def _sdk(self, action: str, despite_can_fault: bool = False):
         if self._piper is None:
             raise NotConnectedError(self.name, f"cannot {action}: not connected (call connect() first)")
+        fault = self._health.fault() if self._health is not None and not despite_can_fault else None
+        if fault is not None:
+            raise DeviceError(self.name, f"cannot {action}: {fault} on {self.config.can_name} (reconnect)")
         return self._piper
 
     # --- modes ------------------------------------------------------------------------------------
@@ -159,7 +274,7 @@ class PiperFollower:
         self._estopped = False
 
     def disable(self) -> None:
-        piper = self._sdk("disable")
+        piper = self._sdk("disable", despite_can_fault=True)  # always try to stop
         piper.GripperCtrl(0, 0, _GRIPPER_DISABLE, 0)
         deadline = self._clock() + self.config.enable_timeout_s
         while piper.DisablePiper():
@@ -170,7 +285,7 @@ class PiperFollower:
 
     def emergency_stop(self) -> None:
         """``MotionCtrl_1`` quick stop (0x150); latched here until ``enable()``."""
-        piper = self._sdk("emergency-stop")
+        piper = self._sdk("emergency-stop", despite_can_fault=True)  # always try to stop
         piper.EmergencyStop(_ESTOP)
         self._enabled = False
         self._estopped = True
