@@ -113,8 +113,9 @@ class OpenCVCamera:
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"camera-{self.name}", daemon=True)
         self._thread.start()
-        deadline = self._clock() + cfg.connect_timeout_s
-        while self._latest is None and self._clock() < deadline and self.error is None:
+        # Wall time, not the station clock: a paused (simulated) station clock must not hang connect.
+        deadline = time.monotonic() + cfg.connect_timeout_s
+        while self._latest is None and time.monotonic() < deadline and self.error is None:
             time.sleep(0.005)
         if self._latest is None:
             reason = self.error or f"no frame within {cfg.connect_timeout_s:g} s"
