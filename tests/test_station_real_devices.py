@@ -56,7 +56,7 @@ def videos(tmp_path_factory) -> dict[str, str]:
 @pytest.fixture()
 def rig(tmp_path, videos):
     channel = f"station-e2e-{next(_channels)}-{time.monotonic_ns()}"
-    firmware = FakePiperFirmware(channel)
+    firmware = FakePiperFirmware(channel, adapter_faults=True)
     servos = FakeServoBus()
     servos.set_actual({1: ARM_MIDDLE, 2: ARM_MIDDLE, 3: ARM_MIDDLE, 4: ARM_MIDDLE, 5: ARM_MIDDLE,
                        6: GRIPPER_OPEN})
@@ -138,7 +138,8 @@ def test_collect_an_episode_with_real_drivers_end_to_end(rig):
     assert data_files and len(videos) >= 4
 
 
-def test_a_can_fault_faults_the_reflex_within_two_ticks_and_reconnect_recovers(rig):
+@pytest.mark.parametrize("fault", ["silent", "bus_off"])
+def test_a_can_fault_faults_the_reflex_within_two_ticks_and_reconnect_recovers(rig, fault):
     runtime, firmware, servos = rig
     runtime.arm()
     servos.set_actual({6: GRIPPER_CLOSED})  # the operator closes the leader: the reflex closes
@@ -147,7 +148,10 @@ def test_a_can_fault_faults_the_reflex_within_two_ticks_and_reconnect_recovers(r
     seen = [(r.state, r.events, r.metrics.error) for r in rig_.loop.history(300) if r.events]
     assert closing, seen
     before = rig_.loop.latest().step
-    firmware.silent = True  # CAN cable pulled / bus-off: no more feedback frames
+    if fault == "silent":
+        firmware.silent = True  # CAN cable pulled: no more feedback frames
+    else:
+        firmware.bus_off()  # the SocketCAN bus-off error frame; sends fail from now on
     assert _wait(lambda: runtime.session_state()["devices"]["follower"]["fault"] is not None, 2.0)
     faulted_at = rig_.station.faults.since("follower")
     assert _wait(lambda: rig_.loop.latest().state == "fault", 2.0)
@@ -164,6 +168,9 @@ def test_a_can_fault_faults_the_reflex_within_two_ticks_and_reconnect_recovers(r
     with pytest.raises(RuntimeConflict, match="device fault"):
         runtime.arm()
 
+    if fault == "bus_off":
+        assert "bus-off" in runtime.session_state()["devices"]["follower"]["fault"]
+        firmware.recover()  # the kernel's restart-ms
     firmware.silent = False
     assert runtime.reconnect() == {}
     servos.set_actual({6: GRIPPER_OPEN})
