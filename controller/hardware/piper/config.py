@@ -6,6 +6,9 @@ from dataclasses import dataclass
 
 from controller.config_loader import require
 
+COMMON_CAN_INTERFACES = ("socketcan", "slcan", "virtual", "pcan", "kvaser", "gs_usb")
+"""python-can interface names accepted without importing python-can to check."""
+
 
 @dataclass(frozen=True, slots=True)
 class PiperFollowerConfig:
@@ -35,10 +38,11 @@ class PiperFollowerConfig:
 
     def validate(self) -> None:
         require(bool(self.can_name), "can_name", "must name the CAN interface (can0)")
-        from can.interfaces import VALID_INTERFACES
+        if self.bustype not in COMMON_CAN_INTERFACES:  # importing python-can costs ~0.2 s: only then
+            from can.interfaces import VALID_INTERFACES
 
-        require(self.bustype in VALID_INTERFACES, "bustype",
-                f"must be a python-can interface ({', '.join(sorted(VALID_INTERFACES))})")
+            require(self.bustype in VALID_INTERFACES, "bustype",
+                    f"must be a python-can interface ({', '.join(sorted(VALID_INTERFACES))})")
         require(1 <= self.speed_pct <= 100, "speed_pct", "must be 1..100")
         require(0.1 <= self.enable_timeout_s <= 30.0, "enable_timeout_s", "must be 0.1..30 s")
         require(0.005 <= self.feedback_timeout_s <= 1.0, "feedback_timeout_s", "must be 5 ms..1 s")

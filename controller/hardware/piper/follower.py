@@ -26,7 +26,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from controller.hardware.interfaces import (
     DeviceError,
@@ -37,8 +37,10 @@ from controller.hardware.interfaces import (
     NotConnectedError,
     check_joint_count,
 )
-from controller.hardware.piper.can_health import CanHealth
 from controller.hardware.piper.config import PiperFollowerConfig
+
+if TYPE_CHECKING:  # python-can is imported with the port, not with the station config
+    from controller.hardware.piper.can_health import CanHealth
 
 MILLIDEG_PER_RAD = 180_000.0 / math.pi
 _CTRL_MODE_CAN = 0x01
@@ -73,6 +75,8 @@ class PiperPorts:
                 raise DeviceError(device, f"CAN interface {config.can_name!r} is already used by another "
                                   "follower in this process (one station per arm)")
             if port is None:
+                from controller.hardware.piper.can_health import CanHealth
+
                 port = _Port(_open_sdk_port(config, device), CanHealth(config.max_error_frames_per_s))
                 self._ports[config.can_name] = port
             port.health.attach(port.piper.GetCanBus())
