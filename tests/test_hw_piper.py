@@ -192,8 +192,12 @@ def test_error_passive_and_interface_bus_state_fault(faulty_arm):
     firmware.adapter.state = can.BusState.ERROR
     with pytest.raises(DeviceError, match=r"bus state ERROR"):
         follower.read_state()
+    # piper_sdk's reader loops without reading (and without sleeping) while the state is not ACTIVE:
+    # the driver closes the port, so that thread leaves instead of spinning a core
+    reader = follower._piper._C_PiperInterface_V2__can_deal_th
+    assert _wait(lambda: not reader.is_alive(), 2.0)
     firmware.adapter.state = can.BusState.ACTIVE
-    follower.reconnect()
+    follower.reconnect()  # finds no reader on the parked port: opens a fresh one
     follower.read_state()
 
 

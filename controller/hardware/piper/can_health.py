@@ -65,6 +65,9 @@ class CanHealth:
         self._recent: deque[float] = deque()
         self.error_frames = 0
         self.failed_sends = 0
+        self.reader_spinning = False
+        """True once ``bus.state`` left ACTIVE: the SDK's reader then returns at once without
+        reading, in a loop without a sleep (one core at 100 % holding the GIL) until the port closes."""
         self._std_can: Any = None
 
     # --- hooks on the SDK's C_STD_CAN ---------------------------------------------------------------
@@ -144,6 +147,8 @@ class CanHealth:
         """The latched fault, after checking the buses' reported state."""
         state = self.bus_state(self._std_can) if self._std_can is not None else None
         with self._lock:
+            if state is not None:
+                self.reader_spinning = True
             if self._fault is None and state is can.BusState.ERROR:
                 self._fault = "CAN bus-off (bus state ERROR reported by the interface)"
             elif self._fault is None and state is can.BusState.PASSIVE:
@@ -153,4 +158,5 @@ class CanHealth:
     def reset(self) -> None:
         with self._lock:
             self._fault = None
+            self.reader_spinning = False
             self._recent.clear()

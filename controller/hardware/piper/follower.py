@@ -97,6 +97,14 @@ class PiperPorts:
             _close_sdk_port(port.piper)
         return self.acquire(holder, config, device)
 
+    def park(self, can_name: str) -> None:
+        """Disconnect the SDK's port (its reader stops) but keep the entry: the next reconnect finds
+        no feedback there and reopens it."""
+        port = self._ports.get(can_name)
+        if port is not None and port.piper.get_connect_status():
+            with contextlib.suppress(Exception):
+                port.piper.DisconnectPort()
+
     def holder(self, can_name: str) -> object | None:
         port = self._ports.get(can_name)
         return None if port is None else port.holder
@@ -222,7 +230,9 @@ class PiperFollower:
             return
         self._health.reset()
         self._enabled = False
-        if self._wait_for_feedback() and self._health.fault() is None:
+        since = self._wall()
+        if (self._piper.get_connect_status() and self._wait_for_feedback(newer_than_wall_s=since)
+                and self._health.fault() is None):
             return
         self._detach()
         port = self._ports.reopen(self, self.config, self.name)
@@ -237,13 +247,22 @@ class PiperFollower:
             self._detach()
             raise DeviceError(self.name, f"{fault} on {self.config.can_name}")
 
-    def _wait_for_feedback(self) -> bool:
+    def _wait_for_feedback(self, newer_than_wall_s: float = 0.0) -> bool:
+        """Joint and gripper feedback fresher than ``feedback_timeout_s`` (and, for a reconnect,
+        received after ``newer_than_wall_s``: a reading cached before the fault proves nothing)."""
         deadline = self._clock() + self.config.connect_timeout_s
         while self._clock() < deadline:
-            if self._feedback_age_s() <= self.config.feedback_timeout_s:
+            if (self._feedback_age_s() <= self.config.feedback_timeout_s
+                    and self._oldest_feedback_wall_s() > newer_than_wall_s):
                 return True
             time.sleep(0.005)
         return False
+
+    def _oldest_feedback_wall_s(self) -> float:
+        piper = self._piper
+        if piper is None:
+            return 0.0
+        return min(piper.GetArmJointMsgs().time_stamp, piper.GetArmGripperMsgs().time_stamp)
 
     def can_fault(self) -> str | None:
         """The latched CAN fault (bus-off, error-passive, error-frame burst, failed send) or None."""
@@ -252,8 +271,11 @@ class PiperFollower:
     def _sdk(self, action: str, despite_can_fault: bool = False):
         if self._piper is None:
             raise NotConnectedError(self.name, f"cannot {action}: not connected (call connect() first)")
-        fault = self._health.fault() if self._health is not None and not despite_can_fault else None
-        if fault is not None:
+        fault = self._health.fault() if self._health is not None else None
+        if fault is not None and self._health.reader_spinning:
+            # Stop the SDK's reader spinning on the bad bus state; reconnect opens a fresh port.
+            self._ports.park(self.config.can_name)
+        if fault is not None and not despite_can_fault:
             raise DeviceError(self.name, f"cannot {action}: {fault} on {self.config.can_name} (reconnect)")
         return self._piper
 
