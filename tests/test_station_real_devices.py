@@ -125,7 +125,10 @@ def test_collect_an_episode_with_real_drivers_end_to_end(rig):
     for k in range(1, 16):  # the operator turns the leader's shoulder pan slowly
         servos.set_actual({1: ARM_MIDDLE + 8 * k})
         time.sleep(0.1)
-    assert _wait(lambda: runtime.session_state()["recording"]["frames"] >= 10, 10.0)
+    # session_state() hands back its last snapshot (``busy``) while the teleop thread holds the lock
+    # for more than 50 ms, which a loaded host does: that snapshot may predate the recording.
+    assert _wait(lambda: (rec := runtime.session_state()["recording"]) is not None and rec["frames"] >= 10,
+                 10.0)
     summary = runtime.stop_recording()
     assert summary["frames"] >= 10
     assert "suggested_outcome" not in summary  # no simulated scene to judge
