@@ -52,7 +52,6 @@ _GRIPPER_DISABLE = 0x00
 ARM_STATUS_ESTOP = 0x01
 
 
-
 @dataclass
 class _Port:
     piper: Any
@@ -188,10 +187,11 @@ class PiperFollower:
         self._attach(port)
         if port.health.fault() is not None or not self._wait_for_feedback():
             # A bus that is dead or faulted from before: a fresh bus once, then give up.
+            since = self._wall()
             port = self._ports.reopen(self, cfg, self.name)
             self._attach(port)
             port.health.reset()
-            if not self._wait_for_feedback():
+            if not self._wait_for_feedback(newer_than_wall_s=since):
                 self._detach()
                 raise DeviceError(
                     self.name,
@@ -235,10 +235,11 @@ class PiperFollower:
                 and self._health.fault() is None):
             return
         self._detach()
+        since = self._wall()  # the SDK instance (one per CAN name) still caches the old feedback
         port = self._ports.reopen(self, self.config, self.name)
         self._attach(port)
         port.health.reset()
-        if not self._wait_for_feedback():
+        if not self._wait_for_feedback(newer_than_wall_s=since):
             self._detach()
             raise DeviceError(self.name, f"no feedback frames on {self.config.can_name} after reopening it "
                               "(is the arm powered and the CAN cable on the arm's port?)")
@@ -250,8 +251,9 @@ class PiperFollower:
     def _wait_for_feedback(self, newer_than_wall_s: float = 0.0) -> bool:
         """Joint and gripper feedback fresher than ``feedback_timeout_s`` (and, for a reconnect,
         received after ``newer_than_wall_s``: a reading cached before the fault proves nothing)."""
-        deadline = self._clock() + self.config.connect_timeout_s
-        while self._clock() < deadline:
+        # Deadlines on wall time, not the station clock: a paused (simulated) clock must not hang.
+        deadline = time.monotonic() + self.config.connect_timeout_s
+        while time.monotonic() < deadline:
             if (self._feedback_age_s() <= self.config.feedback_timeout_s
                     and self._oldest_feedback_wall_s() > newer_than_wall_s):
                 return True
@@ -286,9 +288,9 @@ class PiperFollower:
         piper = self._sdk("enable")
         if self._estopped:
             piper.EmergencyStop(_RESUME)
-        deadline = self._clock() + self.config.enable_timeout_s
+        deadline = time.monotonic() + self.config.enable_timeout_s
         while not piper.EnablePiper():
-            if self._clock() > deadline:
+            if time.monotonic() > deadline:
                 raise DeviceStateError(
                     self.name, f"motors did not report enabled within {self.config.enable_timeout_s:g} s"
                 )
@@ -302,9 +304,9 @@ class PiperFollower:
     def disable(self) -> None:
         piper = self._sdk("disable", despite_can_fault=True)  # always try to stop
         piper.GripperCtrl(0, 0, _GRIPPER_DISABLE, 0)
-        deadline = self._clock() + self.config.enable_timeout_s
+        deadline = time.monotonic() + self.config.enable_timeout_s
         while piper.DisablePiper():
-            if self._clock() > deadline:
+            if time.monotonic() > deadline:
                 break  # reported below through the state; disabling must never hang the caller
             time.sleep(0.01)
         self._enabled = False
