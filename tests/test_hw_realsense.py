@@ -6,7 +6,10 @@ What the fake's API was checked against (``controller/hardware/fakes/realsense.p
   "timeout_ms: Max time in milliseconds to wait until an exception will be thrown"; pyrealsense2
   surfaces that exception as ``RuntimeError``, whose text public code matches as
   ``"Frame didn't arrive within <ms>"`` (and reports for unplugged cameras too);
-  ``rs2_pipeline_try_wait_for_frames`` is the non-raising variant (not used);
+  ``rs2_pipeline_try_wait_for_frames`` is the non-raising variant (not used); the ``rs2::pipeline``
+  member list (docs.ros.org librealsense2 ``classrs2_1_1pipeline-members``) gives
+  ``wait_for_frames(unsigned int timeout_ms=RS2_DEFAULT_TIMEOUT)``, ``start(const config&)``,
+  ``stop()``, ``get_active_profile()`` (the fake's default, 15000 ms, is that constant);
 - public pyrealsense2 code: ``cfg.enable_stream(rs.stream.color, 640, 480, rs.format.bgr8, 30)``,
   ``profile = pipeline.start(cfg)``, ``profile.get_stream(rs.stream.color).as_video_stream_profile()``
   with ``width() height() fps() format()``, ``frames.get_color_frame()``,

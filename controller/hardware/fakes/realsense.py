@@ -9,8 +9,8 @@ and public uses of pyrealsense2; see ``tests/test_hw_realsense.py``):
   ``RuntimeError("Couldn't resolve requests")``, an absent serial ``RuntimeError("No device
   connected")``; ``profile.get_stream(rs.stream.color).as_video_stream_profile()`` has
   ``width() height() fps() format()``;
-- ``pipeline.wait_for_frames(timeout_ms=5000)`` blocks for the next frameset and raises
-  ``RuntimeError("Frame didn't arrive within <timeout_ms>")`` when none comes;
+- ``pipeline.wait_for_frames(timeout_ms=15000)`` (``RS2_DEFAULT_TIMEOUT``) blocks for the next
+  frameset and raises ``RuntimeError("Frame didn't arrive within <timeout_ms>")`` when none comes;
   ``frames.get_color_frame()`` is falsy when the set has no colour frame; ``get_data()`` exposes
   the pixels through the buffer protocol (``np.asanyarray``), plus ``get_frame_number()``;
 - ``rs.context().query_devices()`` lists devices; ``dev.get_info(rs.camera_info.serial_number)``.
@@ -161,7 +161,7 @@ class FakeRealSenseCamera:
                 self._next_t = time.monotonic()
                 return pipeline_profile(self._mode)
 
-            def wait_for_frames(self, timeout_ms: int = 5000) -> composite_frame:
+            def wait_for_frames(self, timeout_ms: int = 15000) -> composite_frame:
                 mode = self._mode
                 if mode is None:
                     raise RuntimeError("wait_for_frames cannot be called before start()")
