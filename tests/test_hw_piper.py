@@ -140,7 +140,8 @@ def faulty_arm():
     channel = f"piper-fault-{next(_channels)}-{time.monotonic_ns()}"
     firmware = FakePiperFirmware(channel, adapter_faults=True)
     follower = PiperFollower(
-        PiperFollowerConfig(can_name=channel, bustype="virtual", judge_flag=False),
+        # a generous feedback timeout: these tests are about CAN errors, not a loaded host's delays
+        PiperFollowerConfig(can_name=channel, bustype="virtual", judge_flag=False, feedback_timeout_s=0.3),
         JointLimits(), GripperLimits(),
     )
     follower.connect()
@@ -218,12 +219,13 @@ def test_failed_sends_fault_the_follower(faulty_arm):
 def test_a_burst_of_bus_errors_faults_a_few_do_not(faulty_arm):
     firmware, follower = faulty_arm
     firmware.error_frames(3)
-    time.sleep(0.1)
-    follower.read_state()
+    assert _wait(lambda: follower._health.error_frames == 3)  # seen, and tolerated
     assert follower.can_fault() is None
     firmware.error_frames(30)
-    assert _fault_latency_s(follower) < 0.5
-    assert "CAN error frames within 1 s" in follower.can_fault()
+    assert _wait(lambda: follower.can_fault() is not None, 0.5)
+    assert "CAN error frames within 1 s (last: protocol violation, bus error)" in follower.can_fault()
+    with pytest.raises(DeviceError, match="CAN error frames"):
+        follower.read_state()
 
 
 # --- one port per CAN name: reconnects and two stations in one process -------------------------------
