@@ -388,7 +388,9 @@ class Experiment:
                       "--arbiter", "on" if arbiter else "off", "--seed", str(e.seed + have),
                       "--schedule", e.schedule, "--duration-s", str(e.duration_s),
                       *self._arbiter_thresholds(), *self._threads_args(),
-                      "--out", str(self.data_dir), "--dataset", name],
+                      "--out", str(self.data_dir), "--dataset", name,
+                      # each cell its own trials.csv / summary.json (cells run side by side)
+                      "--report", str(self.out / "evaluate" / name)],
                      self._log(f"evaluate-{name}"))
 
         self._in_parallel("evaluate", [(self._eval_dataset(*cell), lambda c=cell: cell_run(*c))
