@@ -3,7 +3,8 @@
 Before #19 the deployed pipeline computed ``|d|`` with a float ``cv2.transform``, high-passed the
 flow images with ``cv2.GaussianBlur`` (OpenCV's bit-exact uint8 path) and measured shear as the mean
 dense DIS flow inside the mask. ``BeforeTactileProcessor`` is today's ``TactileProcessor`` with exactly
-those three pieces put back, so a benchmark can time the old and the new implementation in the same
+those three pieces put back (on today's contact-region and flow-window code, scratch buffers
+included), so a benchmark can time the old and the new implementation in the same
 run (this machine's speed varies several-fold from one day to the next; only in-run ratios compare).
 """
 
@@ -28,7 +29,10 @@ class BeforeTactileProcessor(TactileProcessor):
     def difference(self, image: np.ndarray) -> np.ndarray:
         return cv2.transform(cv2.absdiff(image, self._baseline), _CHANNEL_SUM)
 
-    def _flow_input(self, gray: np.ndarray) -> np.ndarray:
+    def _difference(self, image: np.ndarray) -> np.ndarray:
+        return self.difference(image)
+
+    def _flow_input(self, gray: np.ndarray, scratch: object = None) -> np.ndarray:
         if self._highpass_radius == 0:
             return gray
         size = 2 * self._highpass_radius + 1

@@ -316,3 +316,98 @@ def test_lucas_kanade_params_are_validated(calibration: SensorCalibration, field
     bad = dataclasses.replace(CONFIG, lucas_kanade=dataclasses.replace(LucasKanadeParams(), **{field: value}))
     with pytest.raises(ValueError, match=f"lucas_kanade.{field}"):
         TactileProcessor(calibration, bad)
+
+
+def _reference_region(processor: TactileProcessor, image: np.ndarray) -> tuple[np.ndarray, int, float] | None:
+    """The contact mask, pixel count and |d| sum as the module docstring defines them, computed the
+    plain way: full-frame opening, fresh arrays."""
+    import cv2
+
+    from controller.tactile import color_difference
+
+    diff = color_difference(image, processor.calibration.baseline)
+    _, mask = cv2.threshold(diff, float(processor.calibration.contact_threshold), 255, cv2.THRESH_BINARY)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    pixels = cv2.countNonZero(mask)
+    if pixels < math.ceil(CONFIG.min_contact_area * mask.size):
+        return None
+    return mask, pixels, float(diff[mask > 0].astype(np.int64).sum())
+
+
+def test_box_only_opening_and_scratch_buffers_equal_the_plain_computation(
+        sensor: Sensor, calibration: SensorCalibration) -> None:
+    """The region is opened on the raw mask's bounding box only, into reused buffers (#19): the same
+    mask, area and |d| sum as the full-frame opening, also with isolated noise blobs far from the
+    contact, at the image border and without contact; a returned region survives the next frame."""
+    processor = TactileProcessor(calibration, CONFIG)
+    rng = np.random.default_rng(3)
+    kept = []
+    for k, state in enumerate((ContactState(normal_force_n=0.3, cx=0.5, rx=0.2, ry=0.25),
+                               ContactState(normal_force_n=0.4, cx=-0.9, cy=0.9, rx=0.15, ry=0.2),
+                               ContactState.no_contact(), ContactState(normal_force_n=0.2))):
+        image = sensor.frame(state).image.copy()
+        for _ in range(k + 2):  # noise blobs: single pixels (opened away) and 4x4 squares (kept)
+            y, x, size = int(rng.integers(0, 236)), int(rng.integers(0, 316)), int(rng.choice([1, 4]))
+            image[y:y + size, x:x + size] = 255 - image[y:y + size, x:x + size]
+        image[0:4, 316:320] = 255 - image[0:4, 316:320]  # a blob in the corner
+        reference = _reference_region(processor, image)
+        region = processor.contact_region(image)
+        if reference is None:
+            assert region is None
+            continue
+        assert region is not None
+        mask, pixels, weight = reference
+        x, y, w, h = region.box
+        assert (x, y, w, h) == cv2_bounding_rect(mask)
+        assert np.array_equal(region.mask, mask[y:y + h, x:x + w])
+        assert region.pixels == pixels
+        assert region.weight_sum == pytest.approx(weight, abs=1e-6)
+        kept.append((region, mask[y:y + h, x:x + w].copy()))
+    assert len(kept) >= 3
+    for region, mask in kept:  # later frames did not overwrite earlier regions
+        assert np.array_equal(region.mask, mask)
+
+
+def cv2_bounding_rect(mask: np.ndarray) -> tuple[int, int, int, int]:
+    import cv2
+
+    return tuple(int(v) for v in cv2.boundingRect(mask))  # type: ignore[return-value]
+
+
+def test_lucas_kanade_shear_is_unchanged_by_the_point_arithmetic(
+        sensor: Sensor, calibration: SensorCalibration, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The median/outlier/mean step over the tracked points (plain Python since #19) equals the numpy
+    formulation: median per axis, drop points farther than outlier_px in x or y, mean the rest."""
+    import cv2
+
+    processor = TactileProcessor(calibration, CONFIG)
+    lk = CONFIG.lucas_kanade
+    image = sensor.frame(ContactState(normal_force_n=0.35, shear_x_px=1.5, shear_y_px=-0.7)).image
+    region = processor.contact_region(image)
+    assert region is not None
+    height, width = image.shape[:2]
+    x0, y0, x1, y1 = processor._flow_window(region.box, width, height)
+    gray = processor._flow_input(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+    previous, current = processor._baseline_flow[y0:y1, x0:x1], gray[y0:y1, x0:x1]
+    bx, by = region.box[:2]
+    points = processor._grid_points(region.mask, bx, by, bx - x0, by - y0)
+    assert points is not None
+    moved, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, points, None,
+                                                winSize=(lk.window_px, lk.window_px), maxLevel=lk.levels,
+                                                criteria=processor._lk_criteria)
+    shift = (moved - points).reshape(-1, 2)[status.reshape(-1) == 1].astype(np.float64)
+    shift[0] += (5.0, -4.0)  # one mistracked point, which the outlier rule must drop
+    keep = np.abs(shift - np.median(shift, axis=0)).max(axis=1) <= lk.outlier_px
+    expected = shift[keep].mean(axis=0)
+    assert not keep[0] and keep[1:].all()
+    moved = moved.copy()
+    first = int(np.flatnonzero(status.reshape(-1) == 1)[0])
+    moved[first, 0] += (5.0, -4.0)
+
+    def fake_lk(*args: object, **kwargs: object) -> tuple[np.ndarray, np.ndarray, None]:
+        return moved, status, None
+
+    monkeypatch.setattr(cv2, "calcOpticalFlowPyrLK", fake_lk)
+    got = processor._tracked_shear(previous, current, region.mask, region.box, x0, y0)
+    assert got is not None
+    assert got == pytest.approx(tuple(expected), abs=1e-6)

@@ -58,6 +58,7 @@ OpenCV calls release the GIL, so two processors in two threads run in parallel.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -89,8 +90,8 @@ _DIS_PRESETS = {
 class ContactRegion:
     """Contact mask of one frame: the mask, its bounding box and its |d| moments."""
 
-    mask: np.ndarray  # HxW uint8, 255 in contact
-    box: tuple[int, int, int, int]  # x, y, width, height (cv2.boundingRect)
+    mask: np.ndarray  # h x w uint8 of the box only, 255 in contact (0 everywhere outside the box)
+    box: tuple[int, int, int, int]  # x, y, w, h in the image (cv2.boundingRect of the mask)
     pixels: int
     weight_sum: float  # sum of |d| over the mask
     centroid_px: tuple[float, float]  # |d|-weighted centroid (x, y), pixels
@@ -155,6 +156,7 @@ class TactileProcessor:
                                  if self._highpass_radius else None)
         self._baseline_flow = self._flow_input(self._baseline_gray)
         self._prev_shear: tuple[float, float] | None = None
+        self._scratch = _Scratch.for_shape(height, width)
 
     @property
     def sensor(self) -> str:
@@ -185,7 +187,7 @@ class TactileProcessor:
                                       frame.t_host_s)
 
     def _measure(self, image: np.ndarray, frame: Frame) -> SideMetrics:
-        region = self.contact_region(image)
+        region = self._region(image)
         if region is None:
             self._prev_shear = None
             return SideMetrics(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, frame.seq, frame.t_host_s)
@@ -194,7 +196,7 @@ class TactileProcessor:
         cx_px, cy_px = region.centroid_px
         cop_x = (cx_px + 0.5) * 2.0 / width - 1.0
         cop_y = (cy_px + 0.5) * 2.0 / height - 1.0
-        shear_x, shear_y = self.shear_in(image, region.mask, region.box)
+        shear_x, shear_y = self._shear(image, region.mask, region.box)
         if self._prev_shear is None:
             change = 0.0
         else:
@@ -209,107 +211,168 @@ class TactileProcessor:
 
     def contact_region(self, image: np.ndarray) -> ContactRegion | None:
         """Contact mask and |d| moments of ``image``, or None below the minimum contact area."""
-        diff = self.difference(image)
-        _, mask = cv2.threshold(diff, self._threshold, 255, cv2.THRESH_BINARY)
-        if self._kernel is not None:
-            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
-        pixels = cv2.countNonZero(mask)
-        if pixels < self._min_pixels:
+        region = self._region(image)
+        return None if region is None else dataclasses.replace(region, mask=region.mask.copy())
+
+    def _difference(self, image: np.ndarray) -> np.ndarray:
+        """``difference`` into this processor's scratch buffer (valid until the next frame)."""
+        scratch = self._scratch
+        cv2.absdiff(image, self._baseline, dst=scratch.absdiff)
+        blue, green, red = cv2.split(scratch.absdiff, scratch.channels)
+        cv2.add(blue, green, dst=scratch.diff)
+        return cv2.add(scratch.diff, red, dst=scratch.diff)
+
+    def _region(self, image: np.ndarray) -> ContactRegion | None:
+        """``contact_region`` with the mask a view of the scratch buffers (valid until the next frame).
+
+        Every intermediate image goes to a buffer allocated once: a fresh image per call costs page
+        faults that, on a 320x240 frame, take about as long as the arithmetic.
+        """
+        scratch = self._scratch
+        diff = self._difference(image)
+        _, raw = cv2.threshold(diff, self._threshold, 255, cv2.THRESH_BINARY, dst=scratch.raw)
+        # The opening only removes pixels, so the opened mask lies inside the raw mask's bounding
+        # box: open just that box (grown by the kernel's reach, outside of which the raw mask is 0, so
+        # the result equals the full-frame opening) and skip it when even the raw mask is too small.
+        if cv2.countNonZero(raw) < self._min_pixels:
             return None
-        x, y, w, h = cv2.boundingRect(mask)
-        sub_mask = mask[y:y + h, x:x + w]
+        x, y, w, h = cv2.boundingRect(raw)
+        if self._kernel is not None:
+            height, width = self._shape[:2]
+            reach = self._kernel.shape[0] // 2
+            rx0, ry0 = max(0, x - reach), max(0, y - reach)
+            rx1, ry1 = min(width, x + w + reach), min(height, y + h + reach)
+            opened = cv2.morphologyEx(raw[ry0:ry1, rx0:rx1], cv2.MORPH_OPEN, self._kernel,
+                                      dst=scratch.opened[:ry1 - ry0, :rx1 - rx0])
+            pixels = cv2.countNonZero(opened)
+            if pixels < self._min_pixels:
+                return None
+            bx, by, w, h = cv2.boundingRect(opened)
+            x, y = rx0 + bx, ry0 + by
+            sub_mask = opened[by:by + h, bx:bx + w]
+        else:
+            pixels = cv2.countNonZero(raw)
+            sub_mask = raw[y:y + h, x:x + w]
         sub_diff = diff[y:y + h, x:x + w]
-        moments = cv2.moments(cv2.bitwise_and(sub_diff, sub_diff, mask=sub_mask))
+        weighted = scratch.weighted[:h, :w]
+        weighted[...] = 0  # bitwise_and leaves the pixels outside the mask untouched
+        moments = cv2.moments(cv2.bitwise_and(sub_diff, sub_diff, dst=weighted, mask=sub_mask))
         m00 = moments["m00"]
         centroid = (x + moments["m10"] / m00, y + moments["m01"] / m00)
-        return ContactRegion(mask, (x, y, w, h), pixels, m00, centroid)
+        return ContactRegion(sub_mask, (x, y, w, h), pixels, m00, centroid)
 
     def shear_in(self, image: np.ndarray, mask: np.ndarray,
                  box: tuple[int, int, int, int] | None = None) -> tuple[float, float]:
-        """Mean flow (x, y) px from the baseline to ``image`` inside ``mask`` (255 = inside).
+        """Mean flow (x, y) px from the baseline to ``image`` inside ``mask`` (HxW, 255 = inside).
 
         ``box`` (x, y, w, h) bounds the mask; with ``flow_roi`` the flow is computed on it grown by the
         margin, otherwise on the full frame.
         """
-        height, width = self._shape[:2]
         if box is None:
             box = cv2.boundingRect(mask)
+        x, y, w, h = box
+        return self._shear(image, mask[y:y + h, x:x + w], box)
+
+    def _shear(self, image: np.ndarray, box_mask: np.ndarray,
+               box: tuple[int, int, int, int]) -> tuple[float, float]:
+        """``shear_in`` with the mask given on its bounding ``box`` only (it is 0 outside)."""
+        height, width = self._shape[:2]
         if self.config.flow_roi:
             x0, y0, x1, y1 = self._flow_window(box, width, height)
         else:
             x0, y0, x1, y1 = 0, 0, width, height
         # The current crop is filtered with the filter's reach of context around it, so it equals
         # the same window of the full-frame filtered image (as the precomputed baseline is).
+        # LK takes the row-strided window views as they are; DIS needs contiguous copies (_flow).
         pad = self._highpass_radius
         px0, py0 = max(0, x0 - pad), max(0, y0 - pad)
         px1, py1 = min(width, x1 + pad), min(height, y1 + pad)
-        padded = self._flow_input(cv2.cvtColor(image[py0:py1, px0:px1], cv2.COLOR_BGR2GRAY))
-        current = np.ascontiguousarray(padded[y0 - py0:y1 - py0, x0 - px0:x1 - px0])
-        previous = np.ascontiguousarray(self._baseline_flow[y0:y1, x0:x1])
-        window_mask = mask[y0:y1, x0:x1]
+        scratch = self._scratch
+        gray = cv2.cvtColor(image[py0:py1, px0:px1], cv2.COLOR_BGR2GRAY,
+                            dst=scratch.gray[:py1 - py0, :px1 - px0])
+        padded = self._flow_input(gray, scratch)
+        current = padded[y0 - py0:y1 - py0, x0 - px0:x1 - px0]
+        previous = self._baseline_flow[y0:y1, x0:x1]
         if self._flow_method is FlowMethod.LK:
-            tracked = self._tracked_shear(previous, current, window_mask, x0, y0)
+            tracked = self._tracked_shear(previous, current, box_mask, box, x0, y0)
             if tracked is not None:
                 return tracked
         flow = self._flow(previous, current)
-        mean_x, mean_y, _, _ = cv2.mean(flow, mask=window_mask)
+        bx, by = box[0] - x0, box[1] - y0  # the box in window coordinates
+        bh, bw = box_mask.shape
+        mean_x, mean_y, _, _ = cv2.mean(flow[by:by + bh, bx:bx + bw], mask=box_mask)
         return float(mean_x), float(mean_y)
 
-    def _tracked_shear(self, previous: np.ndarray, current: np.ndarray, window_mask: np.ndarray,
-                       x0: int, y0: int) -> tuple[float, float] | None:
-        """Mean LK displacement of grid points inside ``window_mask`` (window origin ``x0, y0`` in
-        the image), or None when no point could be tracked."""
-        points = self._grid_points(window_mask, x0, y0)
+    def _tracked_shear(self, previous: np.ndarray, current: np.ndarray, box_mask: np.ndarray,
+                       box: tuple[int, int, int, int], window_x: int,
+                       window_y: int) -> tuple[float, float] | None:
+        """Mean LK displacement of grid points inside ``box_mask`` (the mask on ``box``), on the
+        flow window ``previous``/``current`` whose origin in the image is ``window_x, window_y``;
+        None when no point could be tracked."""
+        points = self._grid_points(box_mask, box[0], box[1], box[0] - window_x, box[1] - window_y)
         if points is None:
             return None
         lk = self._lk
         moved, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, points, None,
                                                     winSize=(lk.window_px, lk.window_px),
                                                     maxLevel=lk.levels, criteria=self._lk_criteria)
-        good = status.reshape(-1) == 1
-        if not good.any():
+        # A few dozen points: plain Python is cheaper than numpy's per-call overhead here.
+        shifts = [shift for shift, ok in zip((moved - points).reshape(-1, 2).tolist(),
+                                             status.reshape(-1).tolist(), strict=True) if ok == 1]
+        if not shifts:
             return None
-        shift = (moved - points).reshape(-1, 2)[good].astype(np.float64)
         # A point LK locked onto the wrong texture is off by pixels, not hundredths: drop points
         # farther than outlier_px from the median displacement before averaging.
-        offset = np.abs(shift - np.median(shift, axis=0)).max(axis=1)
-        inliers = shift[offset <= lk.outlier_px]
-        mean_x, mean_y = (inliers if inliers.size else shift).mean(axis=0)
-        return float(mean_x), float(mean_y)
+        median_x = _median([dx for dx, _ in shifts])
+        median_y = _median([dy for _, dy in shifts])
+        limit = lk.outlier_px
+        inliers = [(dx, dy) for dx, dy in shifts
+                   if abs(dx - median_x) <= limit and abs(dy - median_y) <= limit] or shifts
+        count = len(inliers)
+        return math.fsum(dx for dx, _ in inliers) / count, math.fsum(dy for _, dy in inliers) / count
 
-    def _grid_points(self, window_mask: np.ndarray, x0: int, y0: int) -> np.ndarray | None:
-        """Nx1x2 float32 window coordinates of the image-fixed grid points inside the mask."""
+    def _grid_points(self, mask: np.ndarray, x0: int, y0: int, shift_x: int = 0,
+                     shift_y: int = 0) -> np.ndarray | None:
+        """Nx1x2 float32 coordinates of the image-fixed grid points inside ``mask`` (whose origin in
+        the image is ``x0, y0``), in the mask's coordinates plus ``shift_x, shift_y``."""
         lk = self._lk
-        inside = cv2.countNonZero(window_mask)
+        inside = cv2.countNonZero(mask)
         if inside == 0:
             return None
         step = max(lk.grid_px, math.ceil(math.sqrt(inside / lk.max_points)))
         # Grid fixed to the image (points at step/2 + k*step), so consecutive frames track the same
         # gel points whatever the window.
         off_x, off_y = (step // 2 - x0) % step, (step // 2 - y0) % step
-        rows, cols = np.nonzero(window_mask[off_y::step, off_x::step])
-        if rows.size == 0:
+        rows, cols = np.nonzero(mask[off_y::step, off_x::step])
+        count = rows.size
+        if count == 0:
             return None
-        if rows.size > lk.max_points:
-            keep = np.linspace(0, rows.size - 1, lk.max_points).round().astype(np.intp)
+        if count > lk.max_points:
+            keep = np.linspace(0, count - 1, lk.max_points).round().astype(np.intp)
             rows, cols = rows[keep], cols[keep]
         points = np.empty((rows.size, 1, 2), dtype=np.float32)
-        points[:, 0, 0] = cols * step + off_x
-        points[:, 0, 1] = rows * step + off_y
+        points[:, 0, 0] = cols * step + (off_x + shift_x)
+        points[:, 0, 1] = rows * step + (off_y + shift_y)
         return points
 
-    def _flow_input(self, gray: np.ndarray) -> np.ndarray:
+    def _flow_input(self, gray: np.ndarray, scratch: _Scratch | None = None) -> np.ndarray:
         """High-pass ``gray`` (texture only, amplified x4 around 128) unless disabled.
 
         Contact shading changes the low spatial frequencies of the image strongly; left in, it reads
         as motion (up to several pixels of false shear on rendered frames). The gel texture is fine
-        grained, so subtracting a Gaussian blur keeps what the flow should track.
+        grained, so subtracting a Gaussian blur keeps what the flow should track. With ``scratch`` the
+        result is a view of its buffers (valid until the next frame).
         """
         if self._highpass_kernel is None:
             return gray
         kernel = self._highpass_kernel
-        blurred = cv2.sepFilter2D(gray, -1, kernel, kernel)  # Gaussian, reflect-101 border as before
-        return cv2.addWeighted(gray, _HIGHPASS_GAIN, blurred, -_HIGHPASS_GAIN, 128.0)
+        height, width = gray.shape
+        blurred = out = None
+        if scratch is not None:
+            blurred, out = scratch.blurred[:height, :width], scratch.flow[:height, :width]
+        # Gaussian, reflect-101 border as before
+        blurred = cv2.sepFilter2D(gray, -1, kernel, kernel, dst=blurred)
+        return cv2.addWeighted(gray, _HIGHPASS_GAIN, blurred, -_HIGHPASS_GAIN, 128.0, dst=out)
 
     def _flow_window(self, box: tuple[int, int, int, int], width: int,
                      height: int) -> tuple[int, int, int, int]:
@@ -322,11 +385,44 @@ class TactileProcessor:
         return x0, y0, x1, y1
 
     def _flow(self, previous: np.ndarray, current: np.ndarray) -> np.ndarray:
+        previous, current = np.ascontiguousarray(previous), np.ascontiguousarray(current)
         if self._dis is not None:
             return self._dis.calc(previous, current, None)
         fb = self.config.farneback
         return cv2.calcOpticalFlowFarneback(previous, current, None, fb.pyr_scale, fb.levels, fb.winsize,
                                             fb.iterations, fb.poly_n, fb.poly_sigma, 0)
+
+
+@dataclass(frozen=True, slots=True)
+class _Scratch:
+    """Per-processor image buffers, allocated once (each frame's intermediates are views of them)."""
+
+    absdiff: np.ndarray  # HxWx3
+    channels: tuple[np.ndarray, np.ndarray, np.ndarray]
+    diff: np.ndarray
+    raw: np.ndarray
+    opened: np.ndarray
+    weighted: np.ndarray
+    gray: np.ndarray
+    blurred: np.ndarray
+    flow: np.ndarray
+
+    @classmethod
+    def for_shape(cls, height: int, width: int) -> _Scratch:
+        def plane() -> np.ndarray:
+            return np.zeros((height, width), dtype=np.uint8)
+
+        return cls(np.zeros((height, width, 3), dtype=np.uint8), (plane(), plane(), plane()), plane(),
+                   plane(), plane(), plane(), plane(), plane(), plane())
+
+
+def _median(values: list[float]) -> float:
+    """Median of a non-empty list (the mean of the two middle values for an even count)."""
+    ordered = sorted(values)
+    middle = len(ordered) // 2
+    if len(ordered) % 2:
+        return ordered[middle]
+    return 0.5 * (ordered[middle - 1] + ordered[middle])
 
 
 def _grow(lo: int, hi: int, minimum: int, limit: int) -> tuple[int, int]:
