@@ -1,12 +1,18 @@
 """Recording benchmark: 30 fps, two 480x640 RGB + two 240x320 tactile streams, next to a 25 Hz loop.
 
-Measures, for ``--seconds`` of recording (default 60):
+Measures, over ``--repeats`` recording windows of ``--seconds`` each (default 3 x 20 s):
 * refused (dropped) frames — target 0;
-* the 25 Hz loop's period deviation p99 and late ticks while recording vs. the same loop alone before
-  and after (same producer work in every window) — target unchanged; a bare pacing process in the
-  same windows shows how late the OS / hypervisor alone made deadlines;
+* the 25 Hz loop's late ticks while recording vs. the same loop alone, in alternating windows
+  (alone, recording, alone, ..., every window ``--seconds`` long, the same producer work in every
+  window) — target: no more late ticks while recording; a bare pacer in the same windows shows how
+  late the OS / hypervisor alone made deadlines. Per window it prints the loop's and the pacer's
+  late deadlines; per recording window the paired difference against the two alone windows around
+  it (loop late rate minus pacer late rate, recording minus alone), and over the pairs the mean,
+  how many were worse and a one-sided Wilcoxon signed-rank p (``paired_comparison``): on a shared
+  VM whose load changes from one window to the next one pair proves nothing, the scatter over
+  several pairs says how far a difference is noise;
 * ``add_frame`` call time (the producer never waits on the encoder);
-* stop → durable episode (``save_episode``) — target <= 1 s;
+* stop → durable episode (``save_episode``, the slowest of the ``--repeats`` episodes) — target <= 1 s;
 * the same frames through lerobot 0.6.1's own ``add_frame``/``save_episode``/``finalize`` (default
   settings, in the Python 3.12 venv, as a subprocess) and the ratio of the stop-to-durable times.
 
@@ -26,8 +32,8 @@ recording, in either order from run to run: that comparison needs a quiet machin
 
 Every run prints the machine reference (``machine_reference.py``) first and the ratios: late ticks
 while recording over late ticks alone (loop and bare pacer), and lerobot's stop-to-durable over ours.
-Usage: python benchmarks/bench_recording.py [--seconds 60] [--no-lerobot] [--compare-in-process]
-       [--json out.json]
+Usage: python benchmarks/bench_recording.py [--seconds 20] [--repeats 3] [--no-lerobot]
+       [--compare-in-process] [--json out.json]
 """
 
 from __future__ import annotations
@@ -154,13 +160,17 @@ def station_frame(i: int, images: dict[str, np.ndarray]) -> dict:
                  t_s=time.monotonic())
 
 
-def run_ours(seconds: float, root: Path, own_process: bool = True) -> dict:
-    """Loop alone (seconds/2) → recording (seconds) → loop alone (seconds/2), one loop throughout.
+def run_ours(seconds: float, root: Path, own_process: bool = True, repeats: int = 3) -> dict:
+    """Alternating windows, one loop and one bare pacer throughout: alone, recording, alone, ...,
+    recording, alone (``repeats`` recording windows of ``seconds`` each, every one its own episode,
+    and ``repeats + 1`` alone windows of the same length).
 
     The producer builds the same 30 fps frames in every window and hands them to the writer only
     while recording, so the difference between the windows is the recorder's alone. A bare pacing
-    process (``bench_loop.reference_pacer``) runs through all three windows and shows how often the
-    OS / hypervisor alone made a deadline late in each.
+    process (``bench_loop.reference_pacer``) runs through all windows and shows how often the OS /
+    hypervisor alone made a deadline late in each. Each recording window is compared with the two
+    alone windows around it (``paired_comparison``), so a load change of the shared machine between
+    windows shows up as scatter between the pairs instead of as a recorder effect.
     """
     import multiprocessing as mp
 
@@ -174,7 +184,8 @@ def run_ours(seconds: float, root: Path, own_process: bool = True) -> dict:
     probe = LoopProbe()
     ctx = mp.get_context("spawn")
     ref_recv, ref_send = ctx.Pipe(duplex=False)
-    total_s = 2.0 * seconds + 15.0  # slack: a loaded machine stretches the windows (worker start, save)
+    # slack: a loaded machine stretches the windows (worker start, saves)
+    total_s = (2 * repeats + 1) * seconds + 15.0 * repeats + 15.0
     pacer_ready, pacer_stop = ctx.Event(), ctx.Event()
     reference = ctx.Process(target=reference_pacer, daemon=True,
                             args=(total_s, LOOP_PERIOD_S, 0.002, True, ref_send, pacer_ready, pacer_stop))
@@ -185,6 +196,9 @@ def run_ours(seconds: float, root: Path, own_process: bool = True) -> dict:
     add_s: list[float] = []
     refused = 0
     frame_index = 0
+    offered = saved = report_refused = 0
+    max_depth: list[object] = []
+    durable: list[float] = []
 
     def produce(window_s: float, record: bool) -> tuple[float, float]:
         nonlocal refused, frame_index
@@ -203,15 +217,23 @@ def run_ours(seconds: float, root: Path, own_process: bool = True) -> dict:
 
     pacer_ready.wait(60.0)
     time.sleep(0.5)
-    before = produce(seconds / 2, False)
-    writer.start_episode("benchmark")
-    frame_index = 0
-    recording = produce(seconds, True)
-    n = len(add_s)
-    stop = time.perf_counter()
-    report = writer.save_episode()
-    durable_s = time.perf_counter() - stop
-    after = produce(seconds / 2, False)
+    spans: list[tuple[str, tuple[float, float]]] = [("alone", produce(seconds, False))]
+    record_wall_s = 0.0
+    for _ in range(repeats):
+        writer.start_episode("benchmark")
+        frame_index = 0
+        n_before = len(add_s)
+        span = produce(seconds, True)
+        record_wall_s += span[1] - span[0]
+        stop = time.perf_counter()
+        report = writer.save_episode()
+        durable.append(time.perf_counter() - stop)
+        offered += len(add_s) - n_before
+        saved += report.length
+        report_refused += report.refused_frames
+        max_depth.append(report.max_queue_depth)
+        spans.append(("recording", span))
+        spans.append(("alone", produce(seconds, False)))
     pacer_stop.set()
     probe.stop()
     writer.close()
@@ -219,18 +241,84 @@ def run_ours(seconds: float, root: Path, own_process: bool = True) -> dict:
     reference.join(5.0)
     add = np.asarray(add_s) * 1e3
     size = sum(p.stat().st_size for p in root.rglob("*.mp4"))
-    windows = {"loop_alone_before": before, "loop_recording": recording, "loop_alone_after": after}
+    windows = [{"kind": kind, "t0_s": span[0], "t1_s": span[1], "loop": probe.window(*span, lateness),
+                "platform_reference": reference_window(lateness, *span)} for kind, span in spans]
     return {"encoders": "own process" if own_process else "threads of the loop's process",
-            "frames_offered": n, "frames_saved": report.length, "refused_frames": refused,
-            "report_refused_frames": report.refused_frames, "max_queue_depth": report.max_queue_depth,
-            "record_wall_s": recording[1] - recording[0], "stop_to_durable_s": durable_s,
+            "repeats": repeats, "window_s": seconds,
+            "frames_offered": offered, "frames_saved": saved, "refused_frames": refused,
+            "report_refused_frames": report_refused, "max_queue_depth_per_episode": max_depth,
+            "record_wall_s": record_wall_s, "stop_to_durable_s": max(durable),
+            "stop_to_durable_s_per_episode": durable,
             "add_frame_ms_p50": float(np.percentile(add, 50)),
             "add_frame_ms_p99": float(np.percentile(add, 99)),
             "add_frame_ms_max": float(add.max()),
-            **{name: {"loop": probe.window(*span, lateness),
-                      "platform_reference": reference_window(lateness, *span)}
-               for name, span in windows.items()},
+            "windows": windows, "paired": paired_comparison(windows),
             "video_mb": size / 1e6}
+
+
+def _rate(window: dict, key: str) -> float | None:
+    """Late deadlines per deadline in one window: the loop's (``key`` of its figures) or, for
+    ``key="pacer"``, the bare pacer's."""
+    if key == "pacer":
+        ref = window["platform_reference"]
+        return None if ref is None else ref["late_over_2ms"] / max(1, ref["deadlines"])
+    value = window["loop"][key]
+    return None if value is None else value / max(1, window["loop"]["ticks"])
+
+
+def paired_comparison(windows: list[dict]) -> dict:
+    """Each recording window against the mean of the alone windows just before and after it.
+
+    Per pair: ``loop_excess`` = (loop late rate - pacer late rate) while recording minus the same
+    while alone, i.e. how much later recording made the loop beyond what the platform did to a bare
+    pacer in the same windows (> 0: recording made the loop later); ``loop_own`` = the same for the
+    loop's late ticks that no pacer stall overlaps. Summary: the mean over the pairs, how many pairs
+    were worse while recording, and the one-sided Wilcoxon signed-rank p-value (scipy) for "recording
+    makes the loop later" (with n pairs the smallest possible p is 1/2^n: 0.125 at 3, 0.031 at 5).
+    """
+    pairs = []
+    for i, window in enumerate(windows):
+        if window["kind"] != "recording" or i == 0 or i + 1 >= len(windows):
+            continue
+        around = (windows[i - 1], windows[i + 1])
+        pair: dict[str, float | None] = {"index": i}
+        for name, key in (("loop", "late_over_2ms"), ("pacer", "pacer"),
+                          ("loop_own", "late_over_2ms_without_a_platform_stall")):
+            rec = _rate(window, key)
+            alone = [_rate(w, key) for w in around]
+            pair[f"{name}_late_rate_recording"] = rec
+            pair[f"{name}_late_rate_alone"] = (None if rec is None or None in alone
+                                               else (alone[0] + alone[1]) / 2.0)  # type: ignore[operator]
+        if pair["pacer_late_rate_alone"] is not None:
+            pair["loop_excess"] = ((pair["loop_late_rate_recording"] - pair["pacer_late_rate_recording"])
+                                   - (pair["loop_late_rate_alone"] - pair["pacer_late_rate_alone"]))
+        else:
+            pair["loop_excess"] = None
+        own = (pair["loop_own_late_rate_recording"], pair["loop_own_late_rate_alone"])
+        pair["loop_own"] = None if None in own else own[0] - own[1]  # type: ignore[operator]
+        pairs.append(pair)
+    out: dict[str, object] = {"pairs": pairs}
+    # "after_first": without the writer's first episode, which also pays one-time start-up work
+    # (measured separately so a warm-up effect and a steady one are not mixed up).
+    for suffix, chosen in (("", pairs), ("_after_first", pairs[1:])):
+        for name in ("loop_excess", "loop_own"):
+            values = [p[name] for p in chosen if p[name] is not None]
+            summary: dict[str, object] = {"n": len(values)}
+            if values:
+                summary.update({"mean": float(np.mean(values)),
+                                "worse_while_recording": sum(v > 0 for v in values),
+                                "wilcoxon_p_greater": _wilcoxon_greater(values)})
+            out[name + suffix] = summary
+    return out
+
+
+def _wilcoxon_greater(values: list[float]) -> float | None:
+    """One-sided signed-rank p-value that the paired differences are > 0 (None if all are 0)."""
+    from scipy.stats import wilcoxon
+
+    if not any(values):
+        return None
+    return float(wilcoxon(values, zero_method="zsplit", alternative="greater").pvalue)
 
 
 def run_lerobot(seconds: float, root: Path) -> dict:
@@ -264,26 +352,30 @@ def run_lerobot(seconds: float, root: Path) -> dict:
 
 
 def loop_ratios(ours: dict) -> dict[str, float | None]:
-    """Late ticks (> 2 ms) while recording over the mean of the two loop-alone windows, for the loop
-    and for the bare pacer in the same windows (> 1: recording made deadlines later), and the same
-    for the late ticks no pacer stall explains."""
-    def ratio(get) -> float | None:
-        alone = (get(ours["loop_alone_before"]) + get(ours["loop_alone_after"])) / 2.0
-        recording = get(ours["loop_recording"])
-        return None if alone == 0 else recording / alone
+    """Late ticks (> 2 ms) per tick while recording over the same while alone, all windows of a
+    kind pooled, for the loop and for the bare pacer in the same windows (> 1: deadlines were later
+    while recording), and the same for the late ticks no pacer stall explains."""
+    def pooled(kind: str, key: str) -> float | None:
+        late = ticks = 0
+        for w in ours["windows"]:
+            if w["kind"] != kind:
+                continue
+            if key == "pacer":
+                ref = w["platform_reference"]
+                if ref is None:
+                    return None
+                late, ticks = late + ref["late_over_2ms"], ticks + ref["deadlines"]
+            else:
+                late, ticks = late + (w["loop"][key] or 0), ticks + w["loop"]["ticks"]
+        return late / max(1, ticks)
 
-    def per_tick(window: dict, key: str) -> float:
-        loop = window["loop"]
-        return (loop[key] or 0) / max(1, loop["ticks"])
+    def ratio(key: str) -> float | None:
+        alone, recording = pooled("alone", key), pooled("recording", key)
+        return None if not alone or recording is None else recording / alone
 
-    out = {"loop_late_per_tick_recording_over_alone": ratio(lambda w: per_tick(w, "late_over_2ms")),
-           "loop_own_late_per_tick_recording_over_alone": ratio(
-               lambda w: per_tick(w, "late_over_2ms_without_a_platform_stall")),
-           "pacer_late_recording_over_alone": None}
-    if ours["loop_recording"]["platform_reference"] is not None:
-        out["pacer_late_recording_over_alone"] = ratio(
-            lambda w: w["platform_reference"]["late_over_2ms"] / max(1, w["platform_reference"]["deadlines"]))
-    return out
+    return {"loop_late_per_tick_recording_over_alone": ratio("late_over_2ms"),
+            "loop_own_late_per_tick_recording_over_alone": ratio("late_over_2ms_without_a_platform_stall"),
+            "pacer_late_recording_over_alone": ratio("pacer")}
 
 
 def summary_lines(result: dict) -> str:
@@ -292,16 +384,27 @@ def summary_lines(result: dict) -> str:
         ours = result.get(name)
         if not ours:
             continue
-        cells = []
-        for window in ("loop_alone_before", "loop_recording", "loop_alone_after"):
-            w = ours[window]
-            ref = w["platform_reference"] or {}
-            cells.append(f"{window}: loop late {w['loop']['late_over_2ms']}/{w['loop']['ticks']} "
-                         f"(unexplained {w['loop']['late_over_2ms_without_a_platform_stall']}), "
-                         f"pacer late {ref.get('late_over_2ms')}/{ref.get('deadlines')}")
         lines.append(f"{name} [{ours['encoders']}]: refused {ours['refused_frames']}/"
-                     f"{ours['frames_offered']}, stop->durable {ours['stop_to_durable_s']:.2f} s; "
-                     + "; ".join(cells))
+                     f"{ours['frames_offered']}, stop->durable max {ours['stop_to_durable_s']:.2f} s "
+                     f"over {ours['repeats']} episodes; windows of {ours['window_s']:g} s:")
+        for i, w in enumerate(ours["windows"]):
+            ref = w["platform_reference"] or {}
+            lines.append(f"  {i:2d} {w['kind']:<9} loop late {w['loop']['late_over_2ms']:3d}/"
+                         f"{w['loop']['ticks']:<4d} (no pacer stall: "
+                         f"{w['loop']['late_over_2ms_without_a_platform_stall']}), overruns "
+                         f"{w['loop']['overruns']}, pacer late {ref.get('late_over_2ms')}/"
+                         f"{ref.get('deadlines')}")
+        paired = ours["paired"]
+        for key, what in (("loop_excess", "loop late rate minus pacer late rate"),
+                          ("loop_own", "loop late rate without a pacer stall"),
+                          ("loop_excess_after_first", "the same without the first episode")):
+            summary = paired[key]
+            if not summary.get("n"):
+                continue
+            p = summary["wilcoxon_p_greater"]
+            lines.append(f"  paired, recording minus alone, {what}: mean {summary['mean']:+.4f} per tick, "
+                         f"worse while recording in {summary['worse_while_recording']} of {summary['n']} "
+                         f"pairs, one-sided Wilcoxon p {'n/a (all 0)' if p is None else f'{p:.3f}'}")
     lines.append(f"ratios: {json.dumps(result.get('ratios'))}")
     if "ratios_in_process" in result:
         lines.append(f"ratios, encoders in the loop's process: {json.dumps(result['ratios_in_process'])}")
@@ -319,7 +422,10 @@ def lerobot_python() -> Path | None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--seconds", type=float, default=20.0,
+                        help="length of each window (alone and recording alike)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="recording windows, each between two loop-alone windows")
     parser.add_argument("--no-lerobot", action="store_true")
     parser.add_argument("--json", type=Path)
     parser.add_argument("--compare-in-process", action="store_true",
@@ -339,10 +445,12 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(tempfile.mkdtemp(prefix="bench-recording-"))
     try:
         result = {"benchmark": "bench_recording", "seconds": args.seconds,
-                  "machine_reference": reference.as_dict(), "ours": run_ours(args.seconds, work / "ours")}
+                  "machine_reference": reference.as_dict(), "ours": run_ours(args.seconds, work / "ours",
+                                                                    repeats=args.repeats)}
         result["ratios"] = loop_ratios(result["ours"])
         if args.compare_in_process:
-            result["ours_in_process"] = run_ours(args.seconds, work / "ours_in_process", own_process=False)
+            result["ours_in_process"] = run_ours(args.seconds, work / "ours_in_process", own_process=False,
+                                                 repeats=args.repeats)
             result["ratios_in_process"] = loop_ratios(result["ours_in_process"])
         python = None if args.no_lerobot else lerobot_python()
         if python is not None:

@@ -90,6 +90,7 @@ class Timing:
     median_ms: float
     p99_ms: float
     steps: int
+    cpu_median_ms: float = float("nan")
     ratio_to_before: float = float("nan")
 
 
@@ -184,18 +185,21 @@ def time_interleaved(steps: dict[str, Callable[[int], object]], seconds: float) 
     """Run the steps round-robin (one step of each per round) for ``seconds`` per step in total, so
     every configuration sees the same moments of a shared machine's load."""
     durations: dict[str, list[float]] = {label: [] for label in steps}
+    cpu: dict[str, list[float]] = {label: [] for label in steps}
     deadline = time.perf_counter() + seconds * len(steps)
     k = 0
     while time.perf_counter() < deadline or k < 20:
         for label, step in steps.items():
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             step(k)
             durations[label].append(time.perf_counter() - start)
+            cpu[label].append(time.process_time() - start_cpu)
         k += 1
     out = []
     for label, values in durations.items():
         ms = 1e3 * np.asarray(values)
-        out.append(Timing(label, float(np.median(ms)), float(np.percentile(ms, 99)), len(values)))
+        out.append(Timing(label, float(np.median(ms)), float(np.percentile(ms, 99)), len(values),
+                          1e3 * float(np.median(cpu[label]))))
     return out
 
 
@@ -266,18 +270,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     for height, width in SIZES[:1] if args.small_only else SIZES:
         timings, accuracies, render_ms = bench_size(height, width, args.seconds, args.full_frame_flow)
         size = f"{width}x{height}"
-        print(f"\n{'size':>8} {'pipeline':<28} {'median':>8} {'p99':>8} {'steps':>6} {'vs before':>10}")
+        print(f"\n{'size':>8} {'pipeline':<28} {'median':>8} {'p99':>8} {'steps':>6} {'vs before':>10} "
+              f"{'cpu median':>11}")
         for t in timings:
             print(f"{size:>8} {t.label:<28} {t.median_ms:8.2f} {t.p99_ms:8.2f} {t.steps:6d} "
-                  f"{t.ratio_to_before:9.2f}x")
+                  f"{t.ratio_to_before:9.2f}x {t.cpu_median_ms:11.2f}")
         print(f"{size:>8} {'render (one frame)':<28} {render_ms:8.2f}")
         modes = {}
+        cpu_ratios: dict[str, float] = {}
         for mode in ("parallel", "sequential"):
             new = _row(timings, f"lk (deployed) ({mode})")
             farneback = _row(timings, f"farneback ({mode})")
             modes[mode] = (new, 1.0 / new.ratio_to_before, farneback.median_ms / new.median_ms)
+            cpu_ratios[mode] = farneback.cpu_median_ms / new.cpu_median_ms
             print(f"{size:>8} {mode}: speed-up over before #19 {modes[mode][1]:.2f}x, "
-                  f"farneback / deployed {modes[mode][2]:.1f}x")
+                  f"farneback / deployed {modes[mode][2]:.1f}x (process CPU time: "
+                  f"{cpu_ratios[mode]:.1f}x)")
         print(f"{size:>8} {'accuracy':<28} {'err mean':>9} {'err p95':>8} {'gain':>6} {'slip thr':>9} "
               f"{'moving':>7} {'hits':>6} {'false':>6}")
         for a in accuracies:
@@ -289,7 +297,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             "render_ms": render_ms, "speedup_over_before": modes["parallel"][1],
             "farneback_over_deployed": modes["parallel"][2],
             "speedup_over_before_sequential": modes["sequential"][1],
-            "farneback_over_deployed_sequential": modes["sequential"][2]}
+            "farneback_over_deployed_sequential": modes["sequential"][2],
+            "farneback_over_deployed_cpu": cpu_ratios["parallel"],
+            "farneback_over_deployed_cpu_sequential": cpu_ratios["sequential"]}
         before_acc, new_acc = accuracies[0], accuracies[1]
         limit = TARGET_SMALL_MS if width == 320 else TARGET_LARGE_MS
         for mode, (new, _speedup, fb_ratio) in modes.items():

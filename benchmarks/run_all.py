@@ -90,6 +90,10 @@ def _recording(data: dict[str, Any]) -> dict[str, Any]:
                            "stop_to_durable_s": round(ours.get("stop_to_durable_s", float("nan")), 2),
                            "lerobot / ours stop-to-durable": data.get("durable_ratio_lerobot_over_ours")}
     out.update({k: None if v is None else round(v, 2) for k, v in (data.get("ratios") or {}).items()})
+    paired = (ours.get("paired") or {}).get("loop_excess") or {}
+    if paired.get("n"):
+        out["paired loop excess late/tick (recording - alone)"] = round(paired["mean"], 4)
+        out["paired pairs worse while recording"] = f"{paired['worse_while_recording']}/{paired['n']}"
     if "ratios_in_process" in data:
         out.update({f"{k} (encoders in-process)": None if v is None else round(v, 2)
                     for k, v in data["ratios_in_process"].items()})
@@ -116,7 +120,8 @@ def _acceptance(data: dict[str, Any]) -> dict[str, Any]:
 BENCHES: tuple[Bench, ...] = (
     Bench("bench_tactile", ("--seconds", "1", "--cv-threads", "1"), headline=_tactile),
     Bench("bench_loop", ("--seconds", "10"), headline=_loop),
-    Bench("bench_recording", ("--seconds", "10", "--compare-in-process"), headline=_recording),
+    Bench("bench_recording", ("--seconds", "5", "--repeats", "3", "--compare-in-process"),
+          headline=_recording),
     Bench("bench_server", ("--seconds", "5"), headline=_server),
     # Owned by another issue (#14): run with the short flags their --help offers.
     Bench("bench_sim", ("--repeat", "1")),

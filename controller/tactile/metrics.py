@@ -52,7 +52,14 @@ Pipeline (each step OpenCV, on uint8 images):
    contact (0 at contact onset and without contact: there is no earlier in-contact shear to compare
    with); ``slip`` when it exceeds ``slip_threshold_px``.
 
-``TactileProcessor`` keeps the previous shear, so it is not thread-safe: use one per sensor/thread.
+Cost (#19, results unchanged bit for bit on bench_tactile's sequences): every intermediate image is
+written into buffers the processor allocates once (a fresh image per call costs page faults that
+take about as long as the arithmetic on a 320x240 frame); the opening runs only on the raw mask's
+bounding box (the opened mask lies inside it); LK reads the window views without copies and its
+few dozen point displacements are reduced in plain Python (numpy's per-call overhead dominated).
+
+``TactileProcessor`` keeps the previous shear and its scratch buffers, so it is not thread-safe: use
+one per sensor/thread.
 OpenCV calls release the GIL, so two processors in two threads run in parallel.
 """
 
