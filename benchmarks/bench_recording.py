@@ -30,6 +30,16 @@ stop → durable 0.24 s (lerobot 132x longer); loop late ticks alone / recording
 (machine reference 340-750 ms) both arrangements showed 5-18x more late ticks per tick while
 recording, in either order from run to run: that comparison needs a quiet machine.
 
+Alternating windows (``--seconds 5 --repeats 4``), measured 2026-12-17 ~18:15 on the shared VM
+under heavy load from other users (machine reference 212 and 109 ms), two runs: 0 of 600 refused,
+stop → durable max 1.16 / 0.70 s; loop late ticks per window (alone, rec, alone, ...) 0, 4, 0, 0, 0,
+0, 2, 2, 1 and 0, 8, 2, 2, 2, 3, 1, 1, 2 of ~124 (the SCHED_FIFO pacer: 0-1 per window); paired
+excess over all four pairs +0.008 / +0.014 late per tick (worse in 2 / 3 of 4 pairs, Wilcoxon p 0.38
+/ 0.19), without the first episode -0.0001 / +0.0002 (worse in 1 / 2 of 3, p 0.75 / 0.38). The first
+recording window after the writer starts is reproducibly the worst (4-35 late ticks, clustered
+~1 s into the episode, with the loop's compute unchanged at 0.2 ms: its thread woke late); later
+recording windows are like the loop alone.
+
 Every run prints the machine reference (``machine_reference.py``) first and the ratios: late ticks
 while recording over late ticks alone (loop and bare pacer), and lerobot's stop-to-durable over ours.
 Usage: python benchmarks/bench_recording.py [--seconds 20] [--repeats 3] [--no-lerobot]

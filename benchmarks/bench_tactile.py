@@ -25,12 +25,26 @@ slower, 640x480 <= 6 ms; shear error and slip events not worse than before. Abso
 depend on the machine and its load (a shared 2-core VM varies several-fold): read the ratios to the
 in-run baseline and the machine reference printed first (benchmarks/README.md).
 
+``farneback`` is the same pipeline with only the flow step swapped (same contact region, same
+high-passed window, ``FarnebackParams``' gelslim_shear set, as in the issue's original run); its
+preprocessing is today's, which is cheaper than the issue's (float colour difference, bit-exact
+GaussianBlur), so against the issue's configuration the ratio would be slightly higher.
+Each row also reports the process CPU time per step (``time.process_time``, both threads): on a
+loaded machine wall-clock medians favour the shorter step (a long step is preempted more often), so
+the ``_cpu_time`` targets are the load-independent reading of the Farneback ratio.
+
 Measured 2026-12-17 (2 s per row, machine reference 25.8 ms, a quiet moment of the shared 2-core VM),
 ms per step for two sensors, parallel / sequential: 320x240 before #19 3.11 / 2.82, deployed 1.81 /
 1.30 (1.7x / 2.2x faster), Farneback 7.01 / 7.17 (3.9x / 5.5x the deployed); 640x480 before 8.86 /
 8.93, deployed 3.38 / 2.82, Farneback 22.0 / 24.2 (6.5x / 8.6x). Shear error (mean |e|) 0.104 ->
 0.030 px at 320x240, 0.048 -> 0.024 px at 640x480; slip events: 3 of 3 jumps, no false alarm,
 before and after.
+After the scratch buffers / box-only opening / plain-Python LK reduction (same results bit for bit),
+measured 2026-12-17 18:10-18:20 under very heavy load (load average ~30 on 2 cores, machine reference
+310-560 ms), process CPU ms per step, parallel / sequential: 320x240 deployed 1.54-1.84 / 1.16-1.32,
+Farneback 7.10-7.50 / 6.88-7.37 (3.9-4.8x / 5.2-6.3x); 640x480 deployed 2.77 / 2.29, Farneback
+23.8 / 23.9 (8.6x / 10.4x). Wall-clock sequential medians 1.18-1.54 ms (320x240) and 2.37 ms
+(640x480); wall-clock Farneback ratios (9-24x) were inflated by the load and are not a result.
 
     python benchmarks/bench_tactile.py --seconds 3 --cv-threads 1 [--json out.json]
 """
@@ -307,6 +321,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             if width == 320:
                 targets[f"{size}_farneback_ge_{TARGET_FARNEBACK_RATIO:g}x_{mode}"] = \
                     fb_ratio >= TARGET_FARNEBACK_RATIO
+                # Under load wall-clock favours the shorter step (a long one is preempted more
+                # often): the CPU-time ratio is the one that does not depend on the load.
+                targets[f"{size}_farneback_ge_{TARGET_FARNEBACK_RATIO:g}x_{mode}_cpu_time"] = \
+                    cpu_ratios[mode] >= TARGET_FARNEBACK_RATIO
         targets[f"{size}_shear_error_not_worse"] = (new_acc.shear_error_mean_px
                                                     <= before_acc.shear_error_mean_px * 1.05)
         targets[f"{size}_slip_not_worse"] = (new_acc.slip_hits >= before_acc.slip_hits

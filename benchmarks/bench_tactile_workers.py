@@ -14,6 +14,11 @@ The arrangements alternate in windows of ``--seconds`` (``--repeats`` each) so b
 of a shared machine. Prints the machine reference first, per-window medians and p99s, and the ratio
 of the medians (one worker / two workers; > 1: the station's default is faster).
 
+Measured 2026-12-17 ~18:10-18:20 on the shared 2-core VM under heavy load (machine reference 402
+and 327 ms), two runs of 3 x 3 s windows each: median of window medians two workers 2.62 / 2.96 ms,
+one worker 3.04 / 3.20 ms (one / two = 1.16x / 1.08x); window medians ranged 2.16-3.34 ms (two) and
+2.60-16.8 ms (one), so the default is the faster arrangement, by a margin within the scatter.
+
     python benchmarks/bench_tactile_workers.py --seconds 3 --repeats 3
 """
 
