@@ -16,9 +16,13 @@ right metrics are computed in parallel; calibration happens before streaming sta
   milliseconds, also in the middle of a frame; without the catch-up such a stall ages the metrics
   past the reflex's staleness horizon and faults the grasp although a fresh frame was there. The
   catch-up shares no state with the worker, so it never waits for it.
-* ``DualTactileProcessor``: synchronous, deterministic two-sided processing (simulator, benchmark):
+* ``DualTactileProcessor``: synchronous, deterministic two-sided processing (benchmarks, tests):
   the right side runs on a helper thread while the caller processes the left; OpenCV releases the
-  GIL, so the two sides really overlap.
+  GIL, so the two sides really overlap. On the 2-core VM the per-step hand-off costs more than it
+  saves (bench_tactile: its "parallel" rows are slower than "sequential" at 320x240), so neither
+  the station nor the simulator uses it: the station runs one ``SensorWorker`` per sensor (no
+  fork-join; bench_tactile_workers.py measures its frame-to-metrics latency against one worker for
+  both sensors) and the simulated episode processes both sides in turn on its own thread.
 * ``calibrate_from_source``: collects the calibration frames from a live source with a timeout.
 
 OpenCV threads: each DIS/Farneback call can itself use OpenCV's thread pool. With both sensors
