@@ -36,9 +36,13 @@ stop → durable max 1.16 / 0.70 s; loop late ticks per window (alone, rec, alon
 0, 2, 2, 1 and 0, 8, 2, 2, 2, 3, 1, 1, 2 of ~124 (the SCHED_FIFO pacer: 0-1 per window); paired
 excess over all four pairs +0.008 / +0.014 late per tick (worse in 2 / 3 of 4 pairs, Wilcoxon p 0.38
 / 0.19), without the first episode -0.0001 / +0.0002 (worse in 1 / 2 of 3, p 0.75 / 0.38). The first
-recording window after the writer starts is reproducibly the worst (4-35 late ticks, clustered
-~1 s into the episode, with the loop's compute unchanged at 0.2 ms: its thread woke late); later
-recording windows are like the loop alone.
+recording window after the writer starts was reproducibly the worst (4-35 late ticks, clustered
+~1 s into the episode, with the loop's compute unchanged at 0.2 ms: its thread woke late): the
+staging thread's first ``pa.array`` imported pandas (pyarrow's shim) under the GIL. Since the writer
+does that at open (``storage.tables.warm_up``), two runs (machine reference 378 / 431 ms): late ticks
+per window 0, 1, 2, 1, 0, 0, 0, 0, 0 and 1, 3, 2, 2, 0, 1, 0, 0, 0 of ~124 (recording windows 2 of
+498 and 6 of 498, alone 2 of 621 and 3 of 618); paired excess -0.003 / +0.007 late per tick (worse
+in 0 / 3 of 4 pairs, Wilcoxon p 1.0 / 0.125): no increase that the scatter between pairs supports.
 
 Every run prints the machine reference (``machine_reference.py``) first and the ratios: late ticks
 while recording over late ticks alone (loop and bare pacer), and lerobot's stop-to-durable over ours.

@@ -22,6 +22,14 @@ from storage.stats import STAT_KEYS, Stats
 PARQUET_OPTIONS: dict[str, Any] = {"compression": "snappy", "use_dictionary": True}
 
 
+def warm_up() -> None:
+    """Run pyarrow's first-use work now: the first ``pa.array`` of a numpy array imports pandas
+    (pyarrow's pandas shim), ~0.5-1 s of import under the GIL. Left to the first frame batch of the
+    first episode, that import held up the 25 Hz loop's thread in the same process (issue #19:
+    4-35 late ticks in the first recording window, none in later ones)."""
+    pa.array(np.zeros(1, dtype=np.float32))
+
+
 def _arrow_type(spec: FeatureSpec | Mapping[str, Any]) -> pa.DataType:
     dtype = spec.dtype if isinstance(spec, FeatureSpec) else spec["dtype"]
     shape = tuple(spec.shape if isinstance(spec, FeatureSpec) else spec["shape"])

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from storage import layout
+from storage import layout, tables
 from storage.atomic import dumps_json, make_dirs, replace_json_atomic, sync_new_dirs
 from storage.commit import EpisodeBundle, apply_commit, prepare_commit
 from storage.dataset import DatasetState, info_dict, load_state, read_json
@@ -202,6 +202,7 @@ class DatasetWriter:
         self._episode: _Episode | None = None
         self._lock_fd: int | None = None
         self._encoder_process: EncoderProcess | None = None  # own_process: started with the writer
+        tables.warm_up()  # at open, not in the first episode's frame batches (see warm_up)
 
         exists = (self.root / layout.INFO_PATH).is_file()
         if not exists:
