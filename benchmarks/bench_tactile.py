@@ -25,12 +25,26 @@ slower, 640x480 <= 6 ms; shear error and slip events not worse than before. Abso
 depend on the machine and its load (a shared 2-core VM varies several-fold): read the ratios to the
 in-run baseline and the machine reference printed first (benchmarks/README.md).
 
+``farneback`` is the same pipeline with only the flow step swapped (same contact region, same
+high-passed window, ``FarnebackParams``' gelslim_shear set, as in the issue's original run); its
+preprocessing is today's, which is cheaper than the issue's (float colour difference, bit-exact
+GaussianBlur), so against the issue's configuration the ratio would be slightly higher.
+Each row also reports the process CPU time per step (``time.process_time``, both threads): on a
+loaded machine wall-clock medians favour the shorter step (a long step is preempted more often), so
+the ``_cpu_time`` targets are the load-independent reading of the Farneback ratio.
+
 Measured 2026-12-17 (2 s per row, machine reference 25.8 ms, a quiet moment of the shared 2-core VM),
 ms per step for two sensors, parallel / sequential: 320x240 before #19 3.11 / 2.82, deployed 1.81 /
 1.30 (1.7x / 2.2x faster), Farneback 7.01 / 7.17 (3.9x / 5.5x the deployed); 640x480 before 8.86 /
 8.93, deployed 3.38 / 2.82, Farneback 22.0 / 24.2 (6.5x / 8.6x). Shear error (mean |e|) 0.104 ->
 0.030 px at 320x240, 0.048 -> 0.024 px at 640x480; slip events: 3 of 3 jumps, no false alarm,
 before and after.
+After the scratch buffers / box-only opening / plain-Python LK reduction (same results bit for bit),
+measured 2026-12-17 18:10-18:20 under very heavy load (load average ~30 on 2 cores, machine reference
+310-560 ms), process CPU ms per step, parallel / sequential: 320x240 deployed 1.54-1.84 / 1.16-1.32,
+Farneback 7.10-7.50 / 6.88-7.37 (3.9-4.8x / 5.2-6.3x); 640x480 deployed 2.77 / 2.29, Farneback
+23.8 / 23.9 (8.6x / 10.4x). Wall-clock sequential medians 1.18-1.54 ms (320x240) and 2.37 ms
+(640x480); wall-clock Farneback ratios (9-24x) were inflated by the load and are not a result.
 
     python benchmarks/bench_tactile.py --seconds 3 --cv-threads 1 [--json out.json]
 """
@@ -90,6 +104,7 @@ class Timing:
     median_ms: float
     p99_ms: float
     steps: int
+    cpu_median_ms: float = float("nan")
     ratio_to_before: float = float("nan")
 
 
@@ -184,18 +199,21 @@ def time_interleaved(steps: dict[str, Callable[[int], object]], seconds: float) 
     """Run the steps round-robin (one step of each per round) for ``seconds`` per step in total, so
     every configuration sees the same moments of a shared machine's load."""
     durations: dict[str, list[float]] = {label: [] for label in steps}
+    cpu: dict[str, list[float]] = {label: [] for label in steps}
     deadline = time.perf_counter() + seconds * len(steps)
     k = 0
     while time.perf_counter() < deadline or k < 20:
         for label, step in steps.items():
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             step(k)
             durations[label].append(time.perf_counter() - start)
+            cpu[label].append(time.process_time() - start_cpu)
         k += 1
     out = []
     for label, values in durations.items():
         ms = 1e3 * np.asarray(values)
-        out.append(Timing(label, float(np.median(ms)), float(np.percentile(ms, 99)), len(values)))
+        out.append(Timing(label, float(np.median(ms)), float(np.percentile(ms, 99)), len(values),
+                          1e3 * float(np.median(cpu[label]))))
     return out
 
 
@@ -266,18 +284,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     for height, width in SIZES[:1] if args.small_only else SIZES:
         timings, accuracies, render_ms = bench_size(height, width, args.seconds, args.full_frame_flow)
         size = f"{width}x{height}"
-        print(f"\n{'size':>8} {'pipeline':<28} {'median':>8} {'p99':>8} {'steps':>6} {'vs before':>10}")
+        print(f"\n{'size':>8} {'pipeline':<28} {'median':>8} {'p99':>8} {'steps':>6} {'vs before':>10} "
+              f"{'cpu median':>11}")
         for t in timings:
             print(f"{size:>8} {t.label:<28} {t.median_ms:8.2f} {t.p99_ms:8.2f} {t.steps:6d} "
-                  f"{t.ratio_to_before:9.2f}x")
+                  f"{t.ratio_to_before:9.2f}x {t.cpu_median_ms:11.2f}")
         print(f"{size:>8} {'render (one frame)':<28} {render_ms:8.2f}")
         modes = {}
+        cpu_ratios: dict[str, float] = {}
         for mode in ("parallel", "sequential"):
             new = _row(timings, f"lk (deployed) ({mode})")
             farneback = _row(timings, f"farneback ({mode})")
             modes[mode] = (new, 1.0 / new.ratio_to_before, farneback.median_ms / new.median_ms)
+            cpu_ratios[mode] = farneback.cpu_median_ms / new.cpu_median_ms
             print(f"{size:>8} {mode}: speed-up over before #19 {modes[mode][1]:.2f}x, "
-                  f"farneback / deployed {modes[mode][2]:.1f}x")
+                  f"farneback / deployed {modes[mode][2]:.1f}x (process CPU time: "
+                  f"{cpu_ratios[mode]:.1f}x)")
         print(f"{size:>8} {'accuracy':<28} {'err mean':>9} {'err p95':>8} {'gain':>6} {'slip thr':>9} "
               f"{'moving':>7} {'hits':>6} {'false':>6}")
         for a in accuracies:
@@ -289,7 +311,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             "render_ms": render_ms, "speedup_over_before": modes["parallel"][1],
             "farneback_over_deployed": modes["parallel"][2],
             "speedup_over_before_sequential": modes["sequential"][1],
-            "farneback_over_deployed_sequential": modes["sequential"][2]}
+            "farneback_over_deployed_sequential": modes["sequential"][2],
+            "farneback_over_deployed_cpu": cpu_ratios["parallel"],
+            "farneback_over_deployed_cpu_sequential": cpu_ratios["sequential"]}
         before_acc, new_acc = accuracies[0], accuracies[1]
         limit = TARGET_SMALL_MS if width == 320 else TARGET_LARGE_MS
         for mode, (new, _speedup, fb_ratio) in modes.items():
@@ -297,6 +321,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             if width == 320:
                 targets[f"{size}_farneback_ge_{TARGET_FARNEBACK_RATIO:g}x_{mode}"] = \
                     fb_ratio >= TARGET_FARNEBACK_RATIO
+                # Under load wall-clock favours the shorter step (a long one is preempted more
+                # often): the CPU-time ratio is the one that does not depend on the load.
+                targets[f"{size}_farneback_ge_{TARGET_FARNEBACK_RATIO:g}x_{mode}_cpu_time"] = \
+                    cpu_ratios[mode] >= TARGET_FARNEBACK_RATIO
         targets[f"{size}_shear_error_not_worse"] = (new_acc.shear_error_mean_px
                                                     <= before_acc.shear_error_mean_px * 1.05)
         targets[f"{size}_slip_not_worse"] = (new_acc.slip_hits >= before_acc.slip_hits
