@@ -17,6 +17,8 @@ from controller.sim.contact import (
     GraspState,
     Loads,
     PadConfig,
+    WallMemory,
+    free_wall_elastic_n,
     squeeze_for_contact_force_m,
     static_contact_force_n,
     step_grasp,
@@ -243,6 +245,86 @@ def test_wall_relaxes_under_a_held_squeeze():
     # Released, nothing pulls: the force is zero at once.
     step_grasp(cup, stiff_gel, g, cup.diameter_at(0.04) + 0.001, Loads(0.0, 0.0, 0.0, 0.0), DT, False, 0.5)
     assert g.force_n == 0.0
+
+
+def test_released_wall_recovers_with_the_retardation_time_hand_computed():
+    # Standard linear solid, no damping, the whole squeeze in the wall: squeezed by δ for t_h, the
+    # wall carries N_el (1 − g + g e^(−t_h/τ)); released, it springs back at once to a residual dent
+    # of N_el' = g N_el (1 − e^(−t_h/τ)) and recovers that as e^(−(1 − g) t / τ).
+    stiff_gel = replace(PAD, normal_stiffness_n_per_m=1e9)
+    cup = replace(PLASTIC_CUP, damping_ns_per_m=0.0)
+    g_frac, tau = cup.relaxation_fraction, cup.relaxation_time_s
+    assert cup.recovery_time_s == pytest.approx(tau / (1 - g_frac))
+    squeeze, t_hold, t_free = 0.003, 2.0, 1.5
+    n_el = cup.elastic_force_n(squeeze)
+    d = cup.diameter_at(0.04)
+    no_load = Loads(0.0, 0.0, 0.0, 0.0)
+    g = GraspState(px=0.0, pz=0.04, psi=0.0)
+    for _ in range(round(t_hold / DT)):
+        step_grasp(cup, stiff_gel, g, d - squeeze, no_load, DT, False, 0.5)
+    assert g.force_n == pytest.approx(n_el * (1 - g_frac + g_frac * math.exp(-t_hold / tau)), rel=0.01)
+    step_grasp(cup, stiff_gel, g, d + 0.005, no_load, DT, False, 0.5)  # fingers wide open
+    residual = g_frac * n_el * (1 - math.exp(-t_hold / tau))  # 0.090 N of a 0.451 N squeeze
+    assert g.force_n == 0.0
+    assert g.elastic_n == pytest.approx(residual, rel=0.01)
+    assert g.wall_squeeze_m == pytest.approx(cup.squeeze_for_force_m(residual), rel=0.01)
+    for _ in range(round(t_free / DT) - 1):
+        step_grasp(cup, stiff_gel, g, d + 0.005, no_load, DT, False, 0.5)
+    recovered = residual * math.exp(-t_free / cup.recovery_time_s)
+    assert g.elastic_n == pytest.approx(recovered, rel=0.01)
+    assert WallMemory.of(g, cup, 7.0).elastic_at(cup, 7.0 + 1.0) == pytest.approx(
+        recovered * math.exp(-1.0 / cup.recovery_time_s), rel=1e-3)
+    # Fingers closing to less than the dent that is left do not touch the wall.
+    dent = cup.squeeze_for_force_m(recovered)
+    step_grasp(cup, stiff_gel, g, d - 0.8 * dent, no_load, DT, False, 0.5)
+    assert g.force_n == 0.0
+    # Closing back to δ: the instantaneous stiffness acts on the squeeze beyond the dent, N_el(δ) −
+    # N_el(dent), less than the fresh wall's N_el(δ) (a wall that had snapped back gives that).
+    step_grasp(cup, stiff_gel, g, d - squeeze, no_load, DT, False, 0.5)
+    expected = n_el - cup.elastic_force_n(dent)
+    assert g.force_n == pytest.approx(expected, rel=0.01) and g.force_n < 0.9 * n_el
+    fresh = GraspState(px=0.0, pz=0.04, psi=0.0)
+    step_grasp(cup, stiff_gel, fresh, d - squeeze, no_load, DT, False, 0.5)
+    assert fresh.force_n == pytest.approx(n_el, rel=1e-3)
+    # Long after (5 retardation times) the wall is as good as new.
+    assert free_wall_elastic_n(cup, residual, 5 * cup.recovery_time_s) < 0.01 * residual
+
+
+def test_a_regrasp_after_set_down_finds_the_wall_still_dented():
+    rig = _HandOff()
+    world = rig.world
+    grasp = world.grasp
+    assert grasp is not None and world.mode is CupMode.GRASPED
+    cup = world.cup
+    diameter = cup.diameter_at(rig.h)
+    world.command_gripper(1e3 * diameter - 5.5, 1.0)  # ≈ 0.45 N, held 2 s
+    world.advance_to(world.t_s + 2.0)
+    released = cup.relaxation_fraction * grasp.elastic_n - grasp.relaxation_n
+    assert released > 0.05
+    world.command_gripper(1e3 * diameter + 6.0, 1.0)
+    t_open = world.t_s
+    world.advance_to(t_open + 0.5)
+    assert world.mode is CupMode.ON_TABLE and world._wall_memory is not None
+    memory = world._wall_memory
+    # The wall recovered freely from the instant the fingers let go (within the 0.5 s of opening).
+    age = memory.released_at_s - t_open
+    assert 0.0 < age < 0.3
+    assert memory.elastic_n == pytest.approx(released * math.exp(-age / cup.recovery_time_s), rel=0.05)
+    # Closing again 1 s later: contact starts only once the fingers pass the recovered dent.
+    world.advance_to(world.t_s + 1.0)
+    world.command_gripper(1e3 * diameter - 3.0, 1.0)
+    while world.mode is not CupMode.GRASPED:
+        before_m = world.gripper.opening_mm * 1e-3
+        world.step()
+    after_m = world.gripper.opening_mm * 1e-3
+    residual = memory.elastic_n * math.exp(-(world.t_s - memory.released_at_s) / cup.recovery_time_s)
+    dent = cup.squeeze_for_force_m(residual)
+    assert dent > 0.0004
+    # The step that found contact is the one whose fingers crossed diameter − dent (within a few µm
+    # of the pose's grasp height); a fresh wall would have been touched at the nominal diameter.
+    assert after_m - 5e-6 <= diameter - dent <= before_m + 5e-6
+    assert before_m < diameter - 0.0004
+    assert world.grasp is not None and world.grasp.elastic_n > 0.0
 
 
 def test_relaxation_loosens_a_light_grasp_under_its_weight():

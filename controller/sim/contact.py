@@ -31,8 +31,10 @@ beyond the pad edge, or a tilt past ``max_tilt_rad``) is a drop.
 The dynamics neglect the coupling between the cup's translation and rotation through its centre of
 mass offset (the cup is 3.5 g; the coupling changes slip onset by a few per cent). The table
 (``controller.sim.world``) loads the cup through the gels' shear compliance and stops a sliding cup
-as a position constraint. The wall's relaxation branch is reset when the fingers let go (its
-recovery is not modelled).
+as a position constraint. When the fingers let go, the wall keeps its viscoelastic state: released,
+a standard linear solid springs back at once by its instantaneous stiffness and recovers the rest of
+its dent with the retardation time ``τ / (1 − g)`` (``free_wall_elastic_n``, ``WallMemory``), so a
+regrasp soon after a long squeeze finds a wall that is still dented.
 """
 
 from __future__ import annotations
@@ -192,6 +194,52 @@ class GraspState:
 
 
 @dataclass(frozen=True, slots=True)
+class WallMemory:
+    """The wall's viscoelastic state at the instant the fingers let go of it.
+
+    ``elastic_n`` is ``N_el`` of the residual squeeze of the free wall just after the release: a
+    standard linear solid unloaded from ``(N_el, m)`` springs back at once until
+    ``(1 − g) N_el' + m' = 0`` with the relaxation branch continuous (``m' = m + g (N_el' − N_el)``),
+    i.e. to ``N_el' = g N_el − m``; after a step squeeze held for ``t`` that is
+    ``g N_el (1 − e^(−t/τ))``. Free, it then recovers as ``N_el' e^(−(1 − g) t / τ)``.
+    """
+
+    elastic_n: float
+    released_at_s: float
+
+    @classmethod
+    def of(cls, grasp: GraspState, cup: CupModel, t_s: float) -> WallMemory:
+        if math.isnan(grasp.wall_squeeze_m):
+            return cls(0.0, t_s)
+        residual = cup.relaxation_fraction * grasp.elastic_n - grasp.relaxation_n
+        return cls(max(0.0, residual), t_s)
+
+    def elastic_at(self, cup: CupModel, t_s: float) -> float:
+        """``N_el`` of the free wall's residual squeeze at ``t_s``."""
+        return free_wall_elastic_n(cup, self.elastic_n, max(0.0, t_s - self.released_at_s))
+
+
+_FRESH_WALL_N = 1e-7
+"""A residual below this (0.1 µN) is a recovered wall: the grasp starts fresh."""
+
+
+def free_wall_elastic_n(cup: CupModel, released_elastic_n: float, elapsed_s: float) -> float:
+    """Creep recovery of the unloaded wall (standard linear solid with ``N = 0``:
+    ``dN_el/dt = −(1 − g) N_el / τ``), from ``N_el`` just after the release."""
+    return released_elastic_n * math.exp(-elapsed_s / cup.recovery_time_s)
+
+
+def resume_wall(grasp: GraspState, cup: CupModel, elastic_n: float, buckled: bool) -> None:
+    """Start ``grasp`` on a free wall that still carries a residual squeeze of ``N_el = elastic_n``
+    (its relaxation branch balances the elastic one: ``m = −(1 − g) N_el``)."""
+    if elastic_n < _FRESH_WALL_N:
+        return
+    grasp.wall_squeeze_m = cup.squeeze_for_force_m(elastic_n, buckled)
+    grasp.elastic_n = elastic_n
+    grasp.relaxation_n = -(1.0 - cup.relaxation_fraction) * elastic_n
+
+
+@dataclass(frozen=True, slots=True)
 class Loads:
     """External loads on the cup in the TCP pad frame (gravity and inertia included by the caller).
 
@@ -315,12 +363,10 @@ def _series_wall_force(
     cup: CupModel, pad: PadConfig, grasp: GraspState, squeeze_m: float, dt_s: float, buckled: bool
 ) -> float:
     """Normal force of the wall and gels in series at a total squeeze, stepping the relaxation."""
-    if squeeze_m <= 0.0:
-        grasp.wall_squeeze_m = 0.0
-        grasp.elastic_n = 0.0
-        grasp.relaxation_n = 0.0
-        return 0.0
     first = math.isnan(grasp.wall_squeeze_m)
+    if first and squeeze_m <= 0.0:
+        grasp.wall_squeeze_m = 0.0
+        return 0.0
     previous = squeeze_m if first else grasp.wall_squeeze_m
     g = cup.relaxation_fraction
     decay = 1.0 / (1.0 + dt_s / cup.relaxation_time_s) if dt_s > 0 else 1.0
@@ -329,6 +375,14 @@ def _series_wall_force(
     m_old, el_old = (0.0, 0.0) if first else (grasp.relaxation_n, grasp.elastic_n)
     gain = 1.0 - g + g * decay  # effective weight of N_el_new in N
     offset = decay * (m_old - g * el_old)
+    # The free wall (N = 0) would sit at N_el = −offset / gain after this step (creep recovery of a
+    # dent a release left behind); the fingers touch it only where their squeeze exceeds that.
+    free_el = -offset / gain if offset < 0.0 else 0.0
+    if squeeze_m <= 0.0 or cup.elastic_force_n(squeeze_m, buckled) <= free_el:
+        grasp.wall_squeeze_m = cup.squeeze_for_force_m(free_el, buckled) if free_el > 0.0 else 0.0
+        grasp.elastic_n = free_el
+        grasp.relaxation_n = decay * (m_old + g * (free_el - el_old))
+        return 0.0
     damping = 0.0 if first or dt_s <= 0 else cup.damping_ns_per_m / dt_s
     # Solve with the effective elastic weight ``gain`` (pass it through a scaled cup).
     x = _solve_wall_squeeze_weighted(cup, pad, squeeze_m, gain, offset, damping, previous, buckled, previous)

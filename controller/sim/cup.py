@@ -130,6 +130,12 @@ class CupModel:
         return self.bottom_diameter_m + (self.top_diameter_m - self.bottom_diameter_m) * z / self.height_m
 
     @property
+    def recovery_time_s(self) -> float:
+        """Retardation time of the unloaded wall's creep recovery, ``τ / (1 − g)`` (standard linear
+        solid at zero load)."""
+        return self.relaxation_time_s / (1.0 - self.relaxation_fraction)
+
+    @property
     def inertia_com_kg_m2(self) -> float:
         """Moment of inertia about a horizontal axis through the centre of mass (thin cone shell)."""
         r_mean = 0.25 * (self.top_diameter_m + self.bottom_diameter_m)

@@ -25,8 +25,10 @@ from controller.sim.contact import (
     GraspState,
     Loads,
     PadConfig,
+    WallMemory,
     contact_valid,
     finger_contacts,
+    resume_wall,
     static_contact_force_n,
     step_grasp,
 )
@@ -167,6 +169,8 @@ class SimWorld:
         self.cup_axis = (0.0, 0.0, 1.0)
         self.cup_velocity = [0.0, 0.0, 0.0]
         self.grasp: GraspState | None = None
+        self._wall_memory: WallMemory | None = None
+        """The wall's state when the fingers last let go (None: never squeezed, a fresh wall)."""
         self._table_push_n = 0.0
         self._table_push_left = False
         self._fall_start_z = 0.0
@@ -365,12 +369,21 @@ class SimWorld:
             return  # the closing axis is far from horizontal: the pads do not bracket the wall
         w = self.gripper.opening_mm * 1e-3
         diameter = self.cup.diameter_at(h)
+        residual_el = 0.0
+        if self._wall_memory is not None:
+            # A dent left by an earlier grasp recovers with the retardation time; until then the wall
+            # stands that much inside its nominal diameter (lumped on the grasp line: the cup does
+            # not turn about its own axis here).
+            residual_el = self._wall_memory.elastic_at(self.cup, self.t_s)
+            if residual_el > 0.0:
+                diameter -= self.cup.squeeze_for_force_m(residual_el, self.damage.irreversible)
         y_off = rel[1]
         near_gap = 0.5 * w - abs(y_off) - 0.5 * diameter
         if near_gap >= 0.0:
             return
         if w <= diameter:
             grasp.squeeze_m = diameter - w
+            resume_wall(grasp, self.cup, residual_el, self.damage.irreversible)
             self.grasp = grasp
             self.mode = CupMode.GRASPED
             self._shift_cup_along_closing_axis(-y_off)
@@ -523,10 +536,15 @@ class SimWorld:
             track.release_height_m = max(0.0, bottom_z)
         self._was_gripping = gripping
 
+    def _remember_wall(self) -> None:
+        if self.grasp is not None:
+            self._wall_memory = WallMemory.of(self.grasp, self.cup, self.t_s)
+
     def _set_down(self) -> None:
         axis = self.cup_axis
         tilt = math.acos(max(-1.0, min(1.0, axis[2])))
         fall = self.track.release_height_m or 0.0
+        self._remember_wall()
         self.grasp = None
         self.cup_velocity = [0.0, 0.0, 0.0]
         if tilt > self.config.tip_tilt_rad or fall > self.config.tip_fall_height_m:
@@ -549,6 +567,7 @@ class SimWorld:
         if self.track.release_height_m is None and self.track.lifted:
             self.track.release_height_m = max(0.0, self._lowest_point_z())
         self._fall_start_z = max(0.0, self._lowest_point_z())
+        self._remember_wall()
         self.grasp = None
         self.mode = CupMode.FALLING
 
