@@ -13,15 +13,23 @@ same seeds (0..N-1), so cells are paired comparisons of the same scenes. Swept (
   bonded-layer estimate: docs/simulation.md).
 
 For each cell and mode it prints the share of stable / loose / drop episodes with 95 % Wilson
-intervals (statsmodels ``proportion_confint(method="wilson")``) and the machine reference.
+intervals (statsmodels ``proportion_confint(method="wilson")``), how many paired seeds changed label
+against the default cell of the same mode, and the machine reference.
 
-Usage: python benchmarks/sim_sensitivity.py [--episodes 8] [--workers 2] [--only PARAM] [--json OUT]
+Episodes run in worker processes (``--workers``; tasks of ``--chunk`` seeds of one cell) and each
+episode's result is cached under ``--cache`` keyed by a hash of ``controller/``'s sources and the
+episode's full configuration, so a cut-short run resumes where it stopped and a changed simulator
+never reuses stale results.
+
+Usage: python benchmarks/sim_sensitivity.py [--episodes 20] [--workers 2] [--only PARAM] [--json OUT]
+       [--cache DIR | --no-cache]
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as dt
+import hashlib
 import json
 import os
 import sys
@@ -43,6 +51,7 @@ from controller.tactile import TactileConfig
 from controller.types import ControlMode
 
 LABELS = ("stable", "loose", "drop")
+DEFAULT_CACHE = Path.home() / ".cache" / "reflex-station" / "sim_sensitivity"
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,22 +109,65 @@ def _config(cell: Cell, seed: int) -> EpisodeConfig:
                          tactile=tactile, cup=cup, render_images=False)
 
 
-def run_cell(args: tuple[Cell, int]) -> dict[str, object]:
-    cell, episodes = args
-    os.nice(5)
+def code_fingerprint() -> str:
+    """Hash of the simulator's and controller's sources: a cached episode is reused only while the
+    code that produced it is unchanged."""
+    root = Path(__file__).resolve().parents[1] / "controller"
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(str(path.relative_to(root)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def episode_key(fingerprint: str, cell: Cell, seed: int) -> str:
+    """Cache key of one episode: the code and the full episode configuration (its repr)."""
+    text = f"{fingerprint}|{_config(cell, seed)!r}"
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+@dataclass(frozen=True, slots=True)
+class Task:
+    cell: Cell
+    seeds: tuple[int, ...]
+    fingerprint: str
+    cache_dir: Path | None
+    nice: int
+
+
+def run_task(task: Task) -> list[dict[str, object]]:
+    """Episodes of one cell (a chunk of its seeds): cached ones are read, the rest run and stored.
+    The chunk shares one ``StationHardware`` (same results as without: docs/simulation.md)."""
+    if task.nice:
+        os.nice(task.nice)
     hardware = None
-    counts = dict.fromkeys(LABELS, 0)
-    reasons: dict[str, int] = {}
-    started = time.perf_counter()
-    for seed in range(episodes):
-        runner = EpisodeRunner(_config(cell, seed), hardware=hardware)
+    out = []
+    for seed in task.seeds:
+        path = None
+        if task.cache_dir is not None:
+            path = task.cache_dir / f"{episode_key(task.fingerprint, task.cell, seed)}.json"
+            if path.exists():
+                try:
+                    out.append(json.loads(path.read_text()) | {"cached": True})
+                    continue
+                except (OSError, ValueError):
+                    pass  # a torn file from a killed run: run the episode again
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        runner = EpisodeRunner(_config(task.cell, seed), hardware=hardware)
         result = runner.run()
         hardware = runner.hardware
-        counts[result.outcome.label.value] += 1
-        for reason in result.outcome.reasons:
-            reasons[reason] = reasons.get(reason, 0) + 1
-    return {"parameter": cell.parameter, "value": cell.value, "mode": cell.mode, "episodes": episodes,
-            "counts": counts, "reasons": reasons, "wall_s": round(time.perf_counter() - started, 1)}
+        row = {"parameter": task.cell.parameter, "value": task.cell.value, "mode": task.cell.mode,
+               "seed": seed, "label": result.outcome.label.value,
+               "reasons": list(result.outcome.reasons),
+               "cpu_s": round(time.process_time() - cpu0, 3),
+               "wall_s": round(time.perf_counter() - wall0, 3),
+               "sim_s": round(result.duration_s, 3)}
+        if path is not None:
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(row) + "\n")
+            os.replace(tmp, path)  # atomic: a kill never leaves a half-written entry
+        out.append(row | {"cached": False})
+    return out
 
 
 def _share(k: int, n: int) -> str:
@@ -123,38 +175,120 @@ def _share(k: int, n: int) -> str:
     return f"{k}/{n} ({100 * k / n:.0f} %, {100 * lo:.0f}–{100 * hi:.0f})"
 
 
+def _tasks(cells: list[Cell], episodes: int, chunk: int, fingerprint: str, cache_dir: Path | None,
+           nice: int) -> list[Task]:
+    tasks = []
+    for cell in cells:
+        for start in range(0, episodes, chunk):
+            seeds = tuple(range(start, min(episodes, start + chunk)))
+            tasks.append(Task(cell, seeds, fingerprint, cache_dir, nice))
+    return tasks
+
+
+def table(cells: list[Cell], rows: list[dict[str, object]]) -> list[str]:
+    """The markdown table: outcome mix per cell with Wilson intervals, and per cell the paired seeds
+    whose label differs from the default cell of the same mode."""
+    by_cell: dict[tuple[str, float, str], dict[int, dict[str, object]]] = {}
+    for row in rows:
+        key = (str(row["parameter"]), float(row["value"]), str(row["mode"]))
+        by_cell.setdefault(key, {})[int(row["seed"])] = row
+    lines = ["| parameter | value | mode | stable (95 % Wilson) | loose | drop | differs from default |",
+             "|---|---|---|---|---|---|---|"]
+    for cell in cells:
+        got = by_cell.get((cell.parameter, cell.value, cell.mode), {})
+        n = len(got)
+        if n == 0:
+            continue
+        counts = dict.fromkeys(LABELS, 0)
+        for row in got.values():
+            counts[str(row["label"])] += 1
+        base = by_cell.get(("default", 0.0, cell.mode), {})
+        if cell.parameter == "default":
+            differs = "—"
+        else:
+            paired = [s for s in got if s in base]
+            changed = sum(1 for s in paired if got[s]["label"] != base[s]["label"])
+            differs = f"{changed}/{len(paired)}"
+        value = "default" if cell.parameter == "default" else f"{cell.value:g}"
+        lines.append(f"| {cell.parameter} | {value} | {cell.mode} | {_share(counts['stable'], n)} | "
+                     f"{_share(counts['loose'], n)} | {_share(counts['drop'], n)} | {differs} |")
+    return lines
+
+
+def reasons(cells: list[Cell], rows: list[dict[str, object]]) -> list[str]:
+    out = []
+    for cell in cells:
+        tally: dict[str, int] = {}
+        for row in rows:
+            if (row["parameter"], row["value"], row["mode"]) == (cell.parameter, cell.value, cell.mode):
+                for reason in row["reasons"]:  # type: ignore[union-attr]
+                    tally[str(reason)] = tally.get(str(reason), 0) + 1
+        if tally:
+            out.append(f"  {cell.parameter}={cell.value:g} {cell.mode}: {tally}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--episodes", type=int, default=8, help="episodes (seeds 0..N-1) per cell")
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--episodes", type=int, default=20, help="episodes (seeds 0..N-1) per cell")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (1: in this process)")
+    parser.add_argument("--chunk", type=int, default=5, help="seeds per task (share one hardware)")
+    parser.add_argument("--json", type=Path, default=None, help="write every episode's row here")
     parser.add_argument("--only", default=None, help="sweep only this parameter (e.g. fn_gain)")
+    parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE,
+                        help="per-episode result cache (resume a cut-short run; keyed by code and config)")
+    parser.add_argument("--no-cache", action="store_true")
+    parser.add_argument("--nice", type=int, default=5, help="extra niceness of the workers")
     args = parser.parse_args(argv)
-    print(f"{dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC, {args.episodes} paired seeds per cell")
+    if args.episodes < 1 or args.workers < 1 or args.chunk < 1:
+        parser.error("--episodes, --workers and --chunk must be >= 1")
+    cells = [c for c in _cells() if args.only is None or c.parameter == args.only]
+    if not cells:
+        known = ", ".join(sorted({c.parameter for c in _cells()}))
+        parser.error(f"unknown parameter {args.only!r} (known: {known})")
+    cache_dir = None if args.no_cache else args.cache
+    if cache_dir is not None:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+    fingerprint = code_fingerprint()
+    print(f"{dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC, {args.episodes} paired seeds per cell, "
+          f"{len(cells)} cells, {args.workers} workers, code {fingerprint}, cache {cache_dir}")
     print(measure_reference().line(), flush=True)
     started = time.perf_counter()
-    cells = [c for c in _cells() if args.only is None or c.parameter == args.only]
-    rows = []
-    print("| parameter | value | mode | stable (95 % Wilson) | loose | drop |")
-    print("|---|---|---|---|---|---|", flush=True)
-    with Pool(args.workers) as pool:
-        # Each row is printed as its cell finishes (in order), so a cut-short run still reports.
-        for row in pool.imap(run_cell, [(c, args.episodes) for c in cells], chunksize=1):
-            rows.append(row)
-            c, n = row["counts"], row["episodes"]
-            value = "default" if row["parameter"] == "default" else f"{row['value']:g}"
-            print(f"| {row['parameter']} | {value} | {row['mode']} | {_share(c['stable'], n)} | "
-                  f"{_share(c['loose'], n)} | {_share(c['drop'], n)} |", flush=True)
-            if args.json is not None:
-                args.json.write_text(json.dumps(rows, indent=2) + "\n")
+    tasks = _tasks(cells, args.episodes, args.chunk, fingerprint, cache_dir, args.nice)
+    rows: list[dict[str, object]] = []
+
+    def collect(done: list[dict[str, object]]) -> None:
+        rows.extend(done)
+        ran = [r for r in done if not r["cached"]]
+        first = done[0]
+        print(f"  {first['parameter']}={first['value']:g} {first['mode']} seeds "
+              f"{done[0]['seed']}..{done[-1]['seed']}: {[r['label'] for r in done]} "
+              f"({len(ran)} run, {len(done) - len(ran)} cached; "
+              f"{sum(float(r['cpu_s']) for r in ran):.1f} s CPU)", flush=True)
+        if args.json is not None:
+            args.json.write_text(json.dumps(rows, indent=1) + "\n")
+
+    if args.workers == 1:
+        for task in tasks:
+            collect(run_task(task))
+    else:
+        with Pool(args.workers) as pool:
+            for done in pool.imap_unordered(run_task, tasks, chunksize=1):
+                collect(done)
+    elapsed = time.perf_counter() - started
     print()
-    for row in rows:
-        print(f"  {row['parameter']}={row['value']:g} {row['mode']}: reasons {row['reasons']} "
-              f"({row['wall_s']} s)")
+    print("\n".join(table(cells, rows)))
+    print()
+    print("loose / drop reasons:")
+    print("\n".join(reasons(cells, rows)) or "  none")
+    ran = [r for r in rows if not r["cached"]]
+    cpu = sum(float(r["cpu_s"]) for r in ran)
+    sim = sum(float(r["sim_s"]) for r in ran)
+    print(f"{len(rows)} episodes ({len(ran)} run, {len(rows) - len(ran)} from the cache); "
+          f"episode CPU {cpu:.0f} s for {sim:.0f} s simulated; total wall time {elapsed:.0f} s")
     print(measure_reference().line())
-    print(f"total wall time {time.perf_counter() - started:.0f} s")
     return 0
 
 
