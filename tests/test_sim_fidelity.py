@@ -13,6 +13,7 @@ import pytest
 
 from controller.hardware import JointLimits
 from controller.sim import kinematics as K
+from controller.sim.cameras import CameraConfig, SceneRenderer
 from controller.sim.contact import (
     GraspState,
     Loads,
@@ -519,3 +520,85 @@ def test_a_light_grasp_loses_the_cup_to_the_push_a_firm_one_keeps_it():
     assert light.track.max_slide_m > 0.003 or light.mode is not CupMode.GRASPED
     firm = _carry_with_push(5.0, 0.25)
     assert firm.mode is CupMode.GRASPED and firm.track.max_slide_m < 0.001
+
+
+# --- the cameras draw the episode's cup ---------------------------------------------------------------
+
+
+def _open_hand_at_the_cup(scenario) -> SimWorld:
+    """A world whose open gripper stands around the cup on the table at 45 mm (the cameras' view of
+    a grasp about to close)."""
+    rig = _HandOff.__new__(_HandOff)
+    rig.world = SimWorld(scenario, seed=0)
+    rig.limits, rig.pitch, rig.q = JointLimits(), math.radians(15.0), list(rig.world.arm.q)
+    rig.cx, rig.cy = scenario.cup_x_m, scenario.cup_y_m
+    rig._move_to(rig.cx, rig.cy, 0.115, 2.0)
+    rig._move_to(rig.cx, rig.cy, 0.045, 1.5)
+    return rig.world
+
+
+def _body_width_px(renderer: SceneRenderer, snap, height_m: float) -> tuple[int, int, float]:
+    """Width of the cup body's colour run on the image row through the cup axis at ``height_m``, the
+    row, and the axis point's depth in the camera (m)."""
+    image = renderer.render(snap, 0)
+    proj = renderer._projector(snap)
+    point = np.asarray(snap.cup_bottom_m) + height_m * np.asarray(snap.cup_axis)
+    (u, v), depth = proj.project(point[None, :])[0][0], float(proj.cam(point[None, :])[0, 2])
+    row = image[round(v)]
+    body = np.all(row == np.array(renderer._body_bgr, dtype=np.uint8), axis=1)
+    left = right = round(u)
+    assert body[left], "the cup axis point must be on the cup's body"
+    while left > 0 and body[left - 1]:
+        left -= 1
+    while right < len(body) - 1 and body[right + 1]:
+        right += 1
+    return right - left + 1, round(v), depth
+
+
+def _silhouette_width_px(renderer: SceneRenderer, snap, geometry, row: int) -> float:
+    """The pinhole image of the solid cone ``geometry`` (densely sampled surface): its extent along
+    image row ``row``."""
+    proj = renderer._projector(snap)
+    u_axis = np.asarray(snap.cup_axis)
+    e1 = np.cross(u_axis, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u_axis, e1)
+    hs = np.linspace(0.0, geometry.height_m, 400)
+    radius = 0.5 * (geometry.bottom_diameter_m
+                    + (geometry.top_diameter_m - geometry.bottom_diameter_m) * hs / geometry.height_m)
+    ang = np.linspace(0.0, 2.0 * math.pi, 720, endpoint=False)
+    pts = (np.asarray(snap.cup_bottom_m)[None, None, :] + hs[:, None, None] * u_axis
+           + radius[:, None, None] * (np.cos(ang)[None, :, None] * e1 + np.sin(ang)[None, :, None] * e2))
+    uv, _ = proj.project(pts.reshape(-1, 3))
+    on_row = np.abs(uv[:, 1] - row) < 0.5
+    return float(uv[on_row, 0].max() - uv[on_row, 0].min())
+
+
+def test_the_cameras_draw_the_episodes_cup_not_the_nominal_one():
+    # Two draws of a batch with ± 3 mm of diameter scatter (the widest the config allows).
+    batch = CupVariation(thickness_rel=0.0, diameter_m=0.003, friction_rel=0.0)
+    draws = sorted((batch.draw(PLASTIC_CUP, seed) for seed in range(12)), key=lambda c: c.top_diameter_m)
+    small, large = draws[0], draws[-1]
+    d_diameter = large.bottom_diameter_m - small.bottom_diameter_m
+    assert d_diameter > 0.004
+    scenario = replace(sample_scenario(0, variation=SceneVariation.none()), cup=small)
+    world = _open_hand_at_the_cup(scenario)
+    snap_small = world.snapshot()
+    assert snap_small.cup_geometry == small.geometry and snap_small.cup_mode is CupMode.ON_TABLE
+    snap_large = replace(snap_small, cup_geometry=large.geometry)
+    for mount, cfg, height in (("front", CameraConfig(noise_sigma=0.0), 0.012),
+                               ("wrist", CameraConfig(noise_sigma=0.0, hfov_deg=87.0), 0.024)):
+        # One renderer of the cup type (as a session shares it) draws both episodes' cups.
+        renderer = SceneRenderer(cfg, mount, PLASTIC_CUP, seed=5)
+        w_small, row, depth = _body_width_px(renderer, snap_small, height)
+        w_large, row_large, _ = _body_width_px(renderer, snap_large, height)
+        assert row_large == row
+        # Each is the pinhole image of its own cone (20-gon rings: within 2 px of the true outline).
+        for width, cup in ((w_small, small), (w_large, large)):
+            assert width == pytest.approx(_silhouette_width_px(renderer, snap_small, cup.geometry, row),
+                                          abs=2.0), mount
+        assert w_large - w_small >= 4, mount
+        if mount == "front":
+            # Far and near the optical axis: ΔD at depth z widens the silhouette by f ΔD / z (≈ 5 px).
+            f = 0.5 * cfg.width / math.tan(math.radians(cfg.hfov_deg) / 2.0)
+            assert w_large - w_small == pytest.approx(f * d_diameter / depth, rel=0.25, abs=1.0)

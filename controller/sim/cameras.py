@@ -7,10 +7,13 @@ robot base) is rendered once and copied per frame. Sensor noise is a randomly of
 seeded bank of Gaussian fields added with saturating uint8 arithmetic (fresh noise per frame would
 cost more than the whole drawing).
 
-Looks: the plastic cup is pale and translucent with faint edges (hard to judge on video, as in the
-paper), the paper cup is opaque white with a coloured band ("clearer visual boundaries", App.
-"Paper-Cup Scope Notes"). A visible dent (squeeze above the cup's visible-deformation load) pinches
-the outline at the grasp line; an irreversible dent adds a crease.
+The cup's shape comes from the snapshot (``WorldSnapshot.cup_geometry``: this episode's cup, drawn
+per seed by ``CupVariation``), its look from the cup type the renderer was built for, so one renderer
+serves every episode of a session. Looks: the plastic cup is pale and translucent with faint edges
+(hard to judge on video, as in the paper), the paper cup is opaque white with a coloured band
+("clearer visual boundaries", App. "Paper-Cup Scope Notes"). A visible dent (squeeze above the
+cup's visible-deformation load) pinches the outline at the grasp line; an irreversible dent adds a
+crease.
 """
 
 from __future__ import annotations
@@ -334,7 +337,7 @@ class SceneRenderer:
     def _cup_rings(self, snap: WorldSnapshot, heights: tuple[float, ...]) -> np.ndarray:
         """World points (len(heights), 20, 3) of rings around the cup axis at the given heights; near
         the grasp line the rings are pinched along the closing axis by the squeeze."""
-        cup = self.cup
+        cup = snap.cup_geometry
         b = np.asarray(snap.cup_bottom_m, dtype=float)
         u = np.asarray(snap.cup_axis, dtype=float)
         r = np.asarray(snap.tcp_rotation, dtype=float).reshape(3, 3)
@@ -369,7 +372,7 @@ class SceneRenderer:
         # on the table for the first third of an episode): reuse its projected outline.
         key = None
         if self._front is not None and snap.cup_mode is not CupMode.GRASPED:
-            key = (snap.cup_bottom_m, snap.cup_axis, snap.cup_mode, snap.irreversible)
+            key = (snap.cup_bottom_m, snap.cup_axis, snap.cup_mode, snap.irreversible, snap.cup_geometry)
             if self._cup_cache is not None and self._cup_cache[0] == key:
                 self._paint_cup(image, self._cup_cache[1], snap.irreversible)
                 return
@@ -382,14 +385,14 @@ class SceneRenderer:
 
     def _cup_pixels(self, proj: _Projector, snap: WorldSnapshot) -> np.ndarray | None:
         """Fixed-point pixels (rings, 20, 2) of the cup's outline rings, or None when behind the camera."""
-        cup = self.cup
+        cup = snap.cup_geometry
         tcp = np.asarray(snap.tcp_m, dtype=float)
         b = np.asarray(snap.cup_bottom_m, dtype=float)
         u = np.asarray(snap.cup_axis, dtype=float)
         grasp_h = float((tcp - b) @ u) if snap.cup_mode is CupMode.GRASPED else 0.5 * cup.height_m
         grasp_h = min(max(grasp_h, 0.005), cup.height_m - 0.005)
         heights = [0.0, 0.5 * grasp_h, grasp_h, 0.5 * (grasp_h + cup.height_m), cup.height_m]
-        if cup.band_bgr is not None:
+        if self._band_bgr is not None:
             heights += [0.45 * cup.height_m, 0.7 * cup.height_m]
         rings = self._cup_rings(snap, tuple(heights))
         n = self._circle.shape[0]

@@ -34,6 +34,21 @@ GRAVITY_M_S2 = 9.81
 
 
 @dataclass(frozen=True, slots=True)
+class CupGeometry:
+    """The shape the cameras draw: one episode's cup (``CupModel.geometry``), which may differ from
+    its type's nominal shape (``controller.sim.scenario.CupVariation``)."""
+
+    height_m: float
+    top_diameter_m: float
+    bottom_diameter_m: float
+
+    def diameter_at(self, height_m: float) -> float:
+        """Outer diameter at ``height_m`` above the bottom (clamped to the cup)."""
+        z = min(max(height_m, 0.0), self.height_m)
+        return self.bottom_diameter_m + (self.top_diameter_m - self.bottom_diameter_m) * z / self.height_m
+
+
+@dataclass(frozen=True, slots=True)
 class CupModel:
     """Geometry, wall mechanics, friction against the gel and look of one cup type (SI units)."""
 
@@ -128,6 +143,10 @@ class CupModel:
         """Outer diameter at ``height_m`` above the bottom (clamped to the cup)."""
         z = min(max(height_m, 0.0), self.height_m)
         return self.bottom_diameter_m + (self.top_diameter_m - self.bottom_diameter_m) * z / self.height_m
+
+    @property
+    def geometry(self) -> CupGeometry:
+        return CupGeometry(self.height_m, self.top_diameter_m, self.bottom_diameter_m)
 
     @property
     def recovery_time_s(self) -> float:

@@ -67,7 +67,7 @@ class EpisodeConfig:
     variation: SceneVariation = field(default_factory=SceneVariation)
     cup: CupModel | None = None
     """Nominal cup instead of ``object_name``'s preset (its ``name`` must still name a preset: the
-    cameras draw that type); None: the preset."""
+    cameras take that type's look; the shape they draw is the episode's cup); None: the preset."""
     """Cup-to-cup and gel scatter drawn per seed (``SceneVariation.none()`` for the nominal cup)."""
     outcome: OutcomeThresholds = field(default_factory=OutcomeThresholds)
     record_hz: float = 30.0

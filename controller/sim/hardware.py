@@ -67,9 +67,9 @@ class StationHardware:
         key = (mount, cup.name)
         renderer = self._scenes.get(key)
         if renderer is None:
-            # The cameras draw the cup type's nominal geometry: an episode's cup differs from it by
-            # a fraction of a millimetre (CupVariation), under a pixel at 640x480, and a renderer
-            # shared by a session's episodes must not depend on which episode built it.
+            # Keyed by the cup type: the renderer takes the type's look from it and each frame's
+            # shape from the snapshot (this episode's cup), so a renderer shared by a session's
+            # episodes does not depend on which episode built it.
             cup = CUPS.get(cup.name, cup)
             sim = self.config.sim
             cfg = sim.front_camera if mount == "front" else sim.wrist_camera

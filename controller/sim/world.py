@@ -32,7 +32,7 @@ from controller.sim.contact import (
     static_contact_force_n,
     step_grasp,
 )
-from controller.sim.cup import GRAVITY_M_S2, DamageState
+from controller.sim.cup import GRAVITY_M_S2, CupGeometry, DamageState
 from controller.sim.gripper import GripperConfig, GripperSim
 from controller.sim.kinematics import tcp_fast
 from controller.sim.scenario import Disturbance, Scenario
@@ -106,6 +106,8 @@ class WorldSnapshot:
     right: FingerContact
     disturbance: DisturbanceState | None
     place_target_m: tuple[float, float]
+    cup_geometry: CupGeometry
+    """This episode's cup shape (the cameras draw it, not the type's nominal one)."""
 
 
 def _mat_vec(r: Sequence[float], v: Sequence[float]) -> tuple[float, float, float]:
@@ -155,6 +157,7 @@ class SimWorld:
         scenario.cup.validate()
         self.scenario = scenario
         self.cup = scenario.cup
+        self._cup_geometry = scenario.cup.geometry
         self.pad = self.config.pad
         self.pad.validate()
         self.dt_s = 1.0 / self.config.physics_hz
@@ -277,6 +280,7 @@ class SimWorld:
             right=right,
             disturbance=self._disturbance_now,
             place_target_m=(self.scenario.place_x_m, self.scenario.place_y_m),
+            cup_geometry=self._cup_geometry,
         )
 
     # --- physics --------------------------------------------------------------------------------------
