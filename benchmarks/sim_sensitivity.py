@@ -132,14 +132,16 @@ class Task:
     seeds: tuple[int, ...]
     fingerprint: str
     cache_dir: Path | None
-    nice: int
+
+
+def _worker_init(nice: int) -> None:
+    if nice:
+        os.nice(nice)  # once per worker process (os.nice is an increment)
 
 
 def run_task(task: Task) -> list[dict[str, object]]:
     """Episodes of one cell (a chunk of its seeds): cached ones are read, the rest run and stored.
     The chunk shares one ``StationHardware`` (same results as without: docs/simulation.md)."""
-    if task.nice:
-        os.nice(task.nice)
     hardware = None
     out = []
     for seed in task.seeds:
@@ -175,13 +177,13 @@ def _share(k: int, n: int) -> str:
     return f"{k}/{n} ({100 * k / n:.0f} %, {100 * lo:.0f}–{100 * hi:.0f})"
 
 
-def _tasks(cells: list[Cell], episodes: int, chunk: int, fingerprint: str, cache_dir: Path | None,
-           nice: int) -> list[Task]:
+def _tasks(cells: list[Cell], episodes: int, chunk: int, fingerprint: str,
+           cache_dir: Path | None) -> list[Task]:
     tasks = []
     for cell in cells:
         for start in range(0, episodes, chunk):
             seeds = tuple(range(start, min(episodes, start + chunk)))
-            tasks.append(Task(cell, seeds, fingerprint, cache_dir, nice))
+            tasks.append(Task(cell, seeds, fingerprint, cache_dir))
     return tasks
 
 
@@ -240,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE,
                         help="per-episode result cache (resume a cut-short run; keyed by code and config)")
     parser.add_argument("--no-cache", action="store_true")
-    parser.add_argument("--nice", type=int, default=5, help="extra niceness of the workers")
+    parser.add_argument("--nice", type=int, default=0, help="extra niceness of the worker processes")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.workers < 1 or args.chunk < 1:
         parser.error("--episodes, --workers and --chunk must be >= 1")
@@ -256,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(cells)} cells, {args.workers} workers, code {fingerprint}, cache {cache_dir}")
     print(measure_reference().line(), flush=True)
     started = time.perf_counter()
-    tasks = _tasks(cells, args.episodes, args.chunk, fingerprint, cache_dir, args.nice)
+    tasks = _tasks(cells, args.episodes, args.chunk, fingerprint, cache_dir)
     rows: list[dict[str, object]] = []
 
     def collect(done: list[dict[str, object]]) -> None:
@@ -274,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         for task in tasks:
             collect(run_task(task))
     else:
-        with Pool(args.workers) as pool:
+        with Pool(args.workers, initializer=_worker_init, initargs=(args.nice,)) as pool:
             for done in pool.imap_unordered(run_task, tasks, chunksize=1):
                 collect(done)
     elapsed = time.perf_counter() - started
