@@ -115,9 +115,12 @@ class GripperSim:
             return self._clamp(centre + half)
         return self._clamp(min(max(self.opening_mm, centre - half), centre + half))
 
-    def step(self, dt_s: float, resisting_force_at) -> None:
+    def step(self, dt_s: float, resisting_force_at, touches_at=None) -> None:
         """Advance by ``dt_s``. ``resisting_force_at(opening_mm)`` is the object's push-back at a
-        candidate finger opening (0 without contact)."""
+        candidate finger opening (0 without contact); ``touches_at(opening_mm)``, when given, whether
+        that push-back is > 0 — all a step needs unless the fingers close (then the force is compared
+        with the effort limit), and much cheaper than the force (a Newton solve of the series
+        contact, at 500 Hz)."""
         cfg = self.config
         previous = self.opening_mm
         if not self.enabled:
@@ -133,8 +136,13 @@ class GripperSim:
         # One evaluation of the wall: at the opening end of the play (where a wall that reaches the
         # fingers holds them).
         at_open_end = self._fingers_for(drive, True)
-        force = resisting_force_at(at_open_end)
-        fingers = at_open_end if force > 0.0 else self._fingers_for(drive, False)
+        if v >= 0.0 and touches_at is not None:
+            force = 0.0  # not compared with the limit when the fingers do not close
+            loaded = touches_at(at_open_end)
+        else:
+            force = resisting_force_at(at_open_end)
+            loaded = force > 0.0
+        fingers = at_open_end if loaded else self._fingers_for(drive, False)
         if v < 0.0 and force > self.force_limit_n:
             drive, fingers = self.drive_mm, self.opening_mm  # the motor cannot push harder: it stalls
             self.blocked = True

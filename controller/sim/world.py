@@ -311,7 +311,7 @@ class SimWorld:
                 self._update_tcp()
             self._update_tcp_motion(dt * k)
         self._update_disturbance()
-        self.gripper.step(dt, self._resisting_force_at)
+        self.gripper.step(dt, self._resisting_force_at, self._touches_at)
         mode = self.mode
         if mode is CupMode.GRASPED:
             self._step_grasped()
@@ -329,6 +329,13 @@ class SimWorld:
                 self.cup, self.pad, squeeze, self.damage.irreversible, self.grasp.wall_squeeze_m
             )
         return self._table_push_n
+
+    def _touches_at(self, opening_mm: float) -> bool:
+        """``_resisting_force_at(opening_mm) > 0`` without solving for the force: the series contact
+        pushes back exactly when the fingers squeeze (its solution is > 0 for any squeeze > 0)."""
+        if self.mode is CupMode.GRASPED and self.grasp is not None:
+            return self.cup.diameter_at(self.grasp.grasp_height_m()) - opening_mm * 1e-3 > 0.0
+        return self._table_push_n > 0.0
 
     def _update_disturbance(self) -> None:
         start = self._disturbance_start_s
