@@ -10,6 +10,8 @@ all four image streams at their default resolution: RGB 640x480 @ 30 fps, tactil
 2. simulator only — the episode's recorded follower commands replayed open-loop into a fresh
    station with the same seed, every stream read at its own frame rate (so every frame is rendered):
    the cost of the simulation and its sensors alone.
+3. physics only — the same replay with no stream read (nothing rendered): the lumped physics,
+   beside a physics engine's figure (hardware.md §5.1).
 
 Each is measured three ways in the same process: images drawn in this process, all four streams
 drawn in a render process (``controller.sim.render_process``, what ``collect`` uses), and only the two
@@ -86,9 +88,11 @@ def closed_loop(mode: ControlMode, seed: int, hardware=None, renderer=None):
 
 
 def simulator_only(
-    seed: int, commands, duration_s: float, start_s: float, hardware=None, renderer=None
+    seed: int, commands, duration_s: float, start_s: float, hardware=None, renderer=None,
+    read_streams: bool = True,
 ) -> tuple[float, float, int]:
-    """Replay ``commands`` into a fresh station, reading every stream at its frame rate."""
+    """Replay ``commands`` into a fresh station, reading every stream at its frame rate (with
+    ``read_streams`` False: none, so nothing is rendered — the physics and the exposures alone)."""
     station = SimStation(seed=seed, hardware=hardware)
     station.connect_all()
     station.follower.enable()
@@ -98,7 +102,8 @@ def simulator_only(
     streams = station.streams
     # Read each frame once it has surely arrived (its latency plus ten mean jitters), so every
     # exposed frame is read and rendered.
-    next_read = [s.phase_s + s.latency_s + 10.0 * s.timing.jitter_mean_s for s in streams]
+    next_read = [s.phase_s + s.latency_s + 10.0 * s.timing.jitter_mean_s if read_streams else math.inf
+                 for s in streams]
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
     rendered0 = sum(stream.rendered for stream in streams)
@@ -191,6 +196,21 @@ def main(argv: list[str] | None = None) -> int:
                     best_sim = (sim_wall, frames, span, sim_cpu)
             assert best_loop is not None and best_sim is not None
             report(label, args.mode, args.seed, best_loop, best_sim)
+        # The lumped physics alone (arm, gripper, cup, table, exposures; nothing rendered): the
+        # figure to set beside a physics engine's (hardware.md §5.1: a lumped-cup MuJoCo scene ran
+        # at about 110x real time on a 2-core machine).
+        result, commands, _, hardware, _ = closed_loop(mode, args.seed, hardware, None)
+        sim_start = min(t for t, _, _ in commands)
+        span = result.duration_s - sim_start
+        best = None
+        for _ in range(max(1, args.repeat)):
+            wall, cpu, _ = simulator_only(args.seed, commands, span, sim_start, hardware, None,
+                                          read_streams=False)
+            best = (wall, cpu) if best is None or wall < best[0] else best
+        assert best is not None
+        print("== physics only (500 Hz world + 250 Hz arm + stream exposures, no images)")
+        print(f"  {best[0]:.3f} s wall for {span:.2f} s -> {span / best[0]:.1f}x real time; "
+              f"CPU {best[1]:.3f} s -> {span / best[1]:.1f}x")
     print(measure_reference().line())
     return 0
 
