@@ -132,6 +132,7 @@ class Task:
     seeds: tuple[int, ...]
     fingerprint: str
     cache_dir: Path | None
+    report_only: bool = False
 
 
 def _worker_init(nice: int) -> None:
@@ -154,6 +155,8 @@ def run_task(task: Task) -> list[dict[str, object]]:
                     continue
                 except (OSError, ValueError):
                     pass  # a torn file from a killed run: run the episode again
+        if task.report_only:
+            continue
         cpu0, wall0 = time.process_time(), time.perf_counter()
         runner = EpisodeRunner(_config(task.cell, seed), hardware=hardware)
         result = runner.run()
@@ -178,12 +181,12 @@ def _share(k: int, n: int) -> str:
 
 
 def _tasks(cells: list[Cell], episodes: int, chunk: int, fingerprint: str,
-           cache_dir: Path | None) -> list[Task]:
+           cache_dir: Path | None, report_only: bool = False) -> list[Task]:
     tasks = []
     for cell in cells:
         for start in range(0, episodes, chunk):
             seeds = tuple(range(start, min(episodes, start + chunk)))
-            tasks.append(Task(cell, seeds, fingerprint, cache_dir))
+            tasks.append(Task(cell, seeds, fingerprint, cache_dir, report_only))
     return tasks
 
 
@@ -242,10 +245,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE,
                         help="per-episode result cache (resume a cut-short run; keyed by code and config)")
     parser.add_argument("--no-cache", action="store_true")
+    parser.add_argument("--report-only", action="store_true",
+                        help="run nothing: print the table of the cached episodes (cells may be short)")
     parser.add_argument("--nice", type=int, default=0, help="extra niceness of the worker processes")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.workers < 1 or args.chunk < 1:
         parser.error("--episodes, --workers and --chunk must be >= 1")
+    if args.report_only and args.no_cache:
+        parser.error("--report-only reads the cache: it cannot go with --no-cache")
     cells = [c for c in _cells() if args.only is None or c.parameter == args.only]
     if not cells:
         known = ", ".join(sorted({c.parameter for c in _cells()}))
@@ -258,10 +265,12 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(cells)} cells, {args.workers} workers, code {fingerprint}, cache {cache_dir}")
     print(measure_reference().line(), flush=True)
     started = time.perf_counter()
-    tasks = _tasks(cells, args.episodes, args.chunk, fingerprint, cache_dir)
+    tasks = _tasks(cells, args.episodes, args.chunk, fingerprint, cache_dir, args.report_only)
     rows: list[dict[str, object]] = []
 
     def collect(done: list[dict[str, object]]) -> None:
+        if not done:
+            return
         rows.extend(done)
         ran = [r for r in done if not r["cached"]]
         first = done[0]
