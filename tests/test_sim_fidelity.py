@@ -13,10 +13,13 @@ import pytest
 
 from controller.hardware import JointLimits
 from controller.sim import kinematics as K
+from controller.sim.cameras import CameraConfig, SceneRenderer
 from controller.sim.contact import (
     GraspState,
     Loads,
     PadConfig,
+    WallMemory,
+    free_wall_elastic_n,
     squeeze_for_contact_force_m,
     static_contact_force_n,
     step_grasp,
@@ -245,6 +248,86 @@ def test_wall_relaxes_under_a_held_squeeze():
     assert g.force_n == 0.0
 
 
+def test_released_wall_recovers_with_the_retardation_time_hand_computed():
+    # Standard linear solid, no damping, the whole squeeze in the wall: squeezed by δ for t_h, the
+    # wall carries N_el (1 − g + g e^(−t_h/τ)); released, it springs back at once to a residual dent
+    # of N_el' = g N_el (1 − e^(−t_h/τ)) and recovers that as e^(−(1 − g) t / τ).
+    stiff_gel = replace(PAD, normal_stiffness_n_per_m=1e9)
+    cup = replace(PLASTIC_CUP, damping_ns_per_m=0.0)
+    g_frac, tau = cup.relaxation_fraction, cup.relaxation_time_s
+    assert cup.recovery_time_s == pytest.approx(tau / (1 - g_frac))
+    squeeze, t_hold, t_free = 0.003, 2.0, 1.5
+    n_el = cup.elastic_force_n(squeeze)
+    d = cup.diameter_at(0.04)
+    no_load = Loads(0.0, 0.0, 0.0, 0.0)
+    g = GraspState(px=0.0, pz=0.04, psi=0.0)
+    for _ in range(round(t_hold / DT)):
+        step_grasp(cup, stiff_gel, g, d - squeeze, no_load, DT, False, 0.5)
+    assert g.force_n == pytest.approx(n_el * (1 - g_frac + g_frac * math.exp(-t_hold / tau)), rel=0.01)
+    step_grasp(cup, stiff_gel, g, d + 0.005, no_load, DT, False, 0.5)  # fingers wide open
+    residual = g_frac * n_el * (1 - math.exp(-t_hold / tau))  # 0.090 N of a 0.451 N squeeze
+    assert g.force_n == 0.0
+    assert g.elastic_n == pytest.approx(residual, rel=0.01)
+    assert g.wall_squeeze_m == pytest.approx(cup.squeeze_for_force_m(residual), rel=0.01)
+    for _ in range(round(t_free / DT) - 1):
+        step_grasp(cup, stiff_gel, g, d + 0.005, no_load, DT, False, 0.5)
+    recovered = residual * math.exp(-t_free / cup.recovery_time_s)
+    assert g.elastic_n == pytest.approx(recovered, rel=0.01)
+    assert WallMemory.of(g, cup, 7.0).elastic_at(cup, 7.0 + 1.0) == pytest.approx(
+        recovered * math.exp(-1.0 / cup.recovery_time_s), rel=1e-3)
+    # Fingers closing to less than the dent that is left do not touch the wall.
+    dent = cup.squeeze_for_force_m(recovered)
+    step_grasp(cup, stiff_gel, g, d - 0.8 * dent, no_load, DT, False, 0.5)
+    assert g.force_n == 0.0
+    # Closing back to δ: the instantaneous stiffness acts on the squeeze beyond the dent, N_el(δ) −
+    # N_el(dent), less than the fresh wall's N_el(δ) (a wall that had snapped back gives that).
+    step_grasp(cup, stiff_gel, g, d - squeeze, no_load, DT, False, 0.5)
+    expected = n_el - cup.elastic_force_n(dent)
+    assert g.force_n == pytest.approx(expected, rel=0.01) and g.force_n < 0.9 * n_el
+    fresh = GraspState(px=0.0, pz=0.04, psi=0.0)
+    step_grasp(cup, stiff_gel, fresh, d - squeeze, no_load, DT, False, 0.5)
+    assert fresh.force_n == pytest.approx(n_el, rel=1e-3)
+    # Long after (5 retardation times) the wall is as good as new.
+    assert free_wall_elastic_n(cup, residual, 5 * cup.recovery_time_s) < 0.01 * residual
+
+
+def test_a_regrasp_after_set_down_finds_the_wall_still_dented():
+    rig = _HandOff()
+    world = rig.world
+    grasp = world.grasp
+    assert grasp is not None and world.mode is CupMode.GRASPED
+    cup = world.cup
+    diameter = cup.diameter_at(rig.h)
+    world.command_gripper(1e3 * diameter - 5.5, 1.0)  # ≈ 0.45 N, held 2 s
+    world.advance_to(world.t_s + 2.0)
+    released = cup.relaxation_fraction * grasp.elastic_n - grasp.relaxation_n
+    assert released > 0.05
+    world.command_gripper(1e3 * diameter + 6.0, 1.0)
+    t_open = world.t_s
+    world.advance_to(t_open + 0.5)
+    assert world.mode is CupMode.ON_TABLE and world._wall_memory is not None
+    memory = world._wall_memory
+    # The wall recovered freely from the instant the fingers let go (within the 0.5 s of opening).
+    age = memory.released_at_s - t_open
+    assert 0.0 < age < 0.3
+    assert memory.elastic_n == pytest.approx(released * math.exp(-age / cup.recovery_time_s), rel=0.05)
+    # Closing again 1 s later: contact starts only once the fingers pass the recovered dent.
+    world.advance_to(world.t_s + 1.0)
+    world.command_gripper(1e3 * diameter - 3.0, 1.0)
+    while world.mode is not CupMode.GRASPED:
+        before_m = world.gripper.opening_mm * 1e-3
+        world.step()
+    after_m = world.gripper.opening_mm * 1e-3
+    residual = memory.elastic_n * math.exp(-(world.t_s - memory.released_at_s) / cup.recovery_time_s)
+    dent = cup.squeeze_for_force_m(residual)
+    assert dent > 0.0004
+    # The step that found contact is the one whose fingers crossed diameter − dent (within a few µm
+    # of the pose's grasp height); a fresh wall would have been touched at the nominal diameter.
+    assert after_m - 5e-6 <= diameter - dent <= before_m + 5e-6
+    assert before_m < diameter - 0.0004
+    assert world.grasp is not None and world.grasp.elastic_n > 0.0
+
+
 def test_relaxation_loosens_a_light_grasp_under_its_weight():
     # Held just above the minimum force, the relaxing wall drops below m g / (2 μs): the cup slides.
     cylinder = replace(PLASTIC_CUP, top_diameter_m=PLASTIC_CUP.bottom_diameter_m)
@@ -437,3 +520,85 @@ def test_a_light_grasp_loses_the_cup_to_the_push_a_firm_one_keeps_it():
     assert light.track.max_slide_m > 0.003 or light.mode is not CupMode.GRASPED
     firm = _carry_with_push(5.0, 0.25)
     assert firm.mode is CupMode.GRASPED and firm.track.max_slide_m < 0.001
+
+
+# --- the cameras draw the episode's cup ---------------------------------------------------------------
+
+
+def _open_hand_at_the_cup(scenario) -> SimWorld:
+    """A world whose open gripper stands around the cup on the table at 45 mm (the cameras' view of
+    a grasp about to close)."""
+    rig = _HandOff.__new__(_HandOff)
+    rig.world = SimWorld(scenario, seed=0)
+    rig.limits, rig.pitch, rig.q = JointLimits(), math.radians(15.0), list(rig.world.arm.q)
+    rig.cx, rig.cy = scenario.cup_x_m, scenario.cup_y_m
+    rig._move_to(rig.cx, rig.cy, 0.115, 2.0)
+    rig._move_to(rig.cx, rig.cy, 0.045, 1.5)
+    return rig.world
+
+
+def _body_width_px(renderer: SceneRenderer, snap, height_m: float) -> tuple[int, int, float]:
+    """Width of the cup body's colour run on the image row through the cup axis at ``height_m``, the
+    row, and the axis point's depth in the camera (m)."""
+    image = renderer.render(snap, 0)
+    proj = renderer._projector(snap)
+    point = np.asarray(snap.cup_bottom_m) + height_m * np.asarray(snap.cup_axis)
+    (u, v), depth = proj.project(point[None, :])[0][0], float(proj.cam(point[None, :])[0, 2])
+    row = image[round(v)]
+    body = np.all(row == np.array(renderer._body_bgr, dtype=np.uint8), axis=1)
+    left = right = round(u)
+    assert body[left], "the cup axis point must be on the cup's body"
+    while left > 0 and body[left - 1]:
+        left -= 1
+    while right < len(body) - 1 and body[right + 1]:
+        right += 1
+    return right - left + 1, round(v), depth
+
+
+def _silhouette_width_px(renderer: SceneRenderer, snap, geometry, row: int) -> float:
+    """The pinhole image of the solid cone ``geometry`` (densely sampled surface): its extent along
+    image row ``row``."""
+    proj = renderer._projector(snap)
+    u_axis = np.asarray(snap.cup_axis)
+    e1 = np.cross(u_axis, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u_axis, e1)
+    hs = np.linspace(0.0, geometry.height_m, 400)
+    radius = 0.5 * (geometry.bottom_diameter_m
+                    + (geometry.top_diameter_m - geometry.bottom_diameter_m) * hs / geometry.height_m)
+    ang = np.linspace(0.0, 2.0 * math.pi, 720, endpoint=False)
+    pts = (np.asarray(snap.cup_bottom_m)[None, None, :] + hs[:, None, None] * u_axis
+           + radius[:, None, None] * (np.cos(ang)[None, :, None] * e1 + np.sin(ang)[None, :, None] * e2))
+    uv, _ = proj.project(pts.reshape(-1, 3))
+    on_row = np.abs(uv[:, 1] - row) < 0.5
+    return float(uv[on_row, 0].max() - uv[on_row, 0].min())
+
+
+def test_the_cameras_draw_the_episodes_cup_not_the_nominal_one():
+    # Two draws of a batch with ± 3 mm of diameter scatter (the widest the config allows).
+    batch = CupVariation(thickness_rel=0.0, diameter_m=0.003, friction_rel=0.0)
+    draws = sorted((batch.draw(PLASTIC_CUP, seed) for seed in range(12)), key=lambda c: c.top_diameter_m)
+    small, large = draws[0], draws[-1]
+    d_diameter = large.bottom_diameter_m - small.bottom_diameter_m
+    assert d_diameter > 0.004
+    scenario = replace(sample_scenario(0, variation=SceneVariation.none()), cup=small)
+    world = _open_hand_at_the_cup(scenario)
+    snap_small = world.snapshot()
+    assert snap_small.cup_geometry == small.geometry and snap_small.cup_mode is CupMode.ON_TABLE
+    snap_large = replace(snap_small, cup_geometry=large.geometry)
+    for mount, cfg, height in (("front", CameraConfig(noise_sigma=0.0), 0.012),
+                               ("wrist", CameraConfig(noise_sigma=0.0, hfov_deg=87.0), 0.024)):
+        # One renderer of the cup type (as a session shares it) draws both episodes' cups.
+        renderer = SceneRenderer(cfg, mount, PLASTIC_CUP, seed=5)
+        w_small, row, depth = _body_width_px(renderer, snap_small, height)
+        w_large, row_large, _ = _body_width_px(renderer, snap_large, height)
+        assert row_large == row
+        # Each is the pinhole image of its own cone (20-gon rings: within 2 px of the true outline).
+        for width, cup in ((w_small, small), (w_large, large)):
+            assert width == pytest.approx(_silhouette_width_px(renderer, snap_small, cup.geometry, row),
+                                          abs=2.0), mount
+        assert w_large - w_small >= 4, mount
+        if mount == "front":
+            # Far and near the optical axis: ΔD at depth z widens the silhouette by f ΔD / z (≈ 5 px).
+            f = 0.5 * cfg.width / math.tan(math.radians(cfg.hfov_deg) / 2.0)
+            assert w_large - w_small == pytest.approx(f * d_diameter / depth, rel=0.25, abs=1.0)

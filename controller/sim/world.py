@@ -25,12 +25,14 @@ from controller.sim.contact import (
     GraspState,
     Loads,
     PadConfig,
+    WallMemory,
     contact_valid,
     finger_contacts,
+    resume_wall,
     static_contact_force_n,
     step_grasp,
 )
-from controller.sim.cup import GRAVITY_M_S2, DamageState
+from controller.sim.cup import GRAVITY_M_S2, CupGeometry, DamageState
 from controller.sim.gripper import GripperConfig, GripperSim
 from controller.sim.kinematics import tcp_fast
 from controller.sim.scenario import Disturbance, Scenario
@@ -104,6 +106,8 @@ class WorldSnapshot:
     right: FingerContact
     disturbance: DisturbanceState | None
     place_target_m: tuple[float, float]
+    cup_geometry: CupGeometry
+    """This episode's cup shape (the cameras draw it, not the type's nominal one)."""
 
 
 def _mat_vec(r: Sequence[float], v: Sequence[float]) -> tuple[float, float, float]:
@@ -153,6 +157,7 @@ class SimWorld:
         scenario.cup.validate()
         self.scenario = scenario
         self.cup = scenario.cup
+        self._cup_geometry = scenario.cup.geometry
         self.pad = self.config.pad
         self.pad.validate()
         self.dt_s = 1.0 / self.config.physics_hz
@@ -167,6 +172,8 @@ class SimWorld:
         self.cup_axis = (0.0, 0.0, 1.0)
         self.cup_velocity = [0.0, 0.0, 0.0]
         self.grasp: GraspState | None = None
+        self._wall_memory: WallMemory | None = None
+        """The wall's state when the fingers last let go (None: never squeezed, a fresh wall)."""
         self._table_push_n = 0.0
         self._table_push_left = False
         self._fall_start_z = 0.0
@@ -273,6 +280,7 @@ class SimWorld:
             right=right,
             disturbance=self._disturbance_now,
             place_target_m=(self.scenario.place_x_m, self.scenario.place_y_m),
+            cup_geometry=self._cup_geometry,
         )
 
     # --- physics --------------------------------------------------------------------------------------
@@ -303,7 +311,7 @@ class SimWorld:
                 self._update_tcp()
             self._update_tcp_motion(dt * k)
         self._update_disturbance()
-        self.gripper.step(dt, self._resisting_force_at)
+        self.gripper.step(dt, self._resisting_force_at, self._touches_at)
         mode = self.mode
         if mode is CupMode.GRASPED:
             self._step_grasped()
@@ -321,6 +329,13 @@ class SimWorld:
                 self.cup, self.pad, squeeze, self.damage.irreversible, self.grasp.wall_squeeze_m
             )
         return self._table_push_n
+
+    def _touches_at(self, opening_mm: float) -> bool:
+        """``_resisting_force_at(opening_mm) > 0`` without solving for the force: the series contact
+        pushes back exactly when the fingers squeeze (its solution is > 0 for any squeeze > 0)."""
+        if self.mode is CupMode.GRASPED and self.grasp is not None:
+            return self.cup.diameter_at(self.grasp.grasp_height_m()) - opening_mm * 1e-3 > 0.0
+        return self._table_push_n > 0.0
 
     def _update_disturbance(self) -> None:
         start = self._disturbance_start_s
@@ -365,12 +380,21 @@ class SimWorld:
             return  # the closing axis is far from horizontal: the pads do not bracket the wall
         w = self.gripper.opening_mm * 1e-3
         diameter = self.cup.diameter_at(h)
+        residual_el = 0.0
+        if self._wall_memory is not None:
+            # A dent left by an earlier grasp recovers with the retardation time; until then the wall
+            # stands that much inside its nominal diameter (lumped on the grasp line: the cup does
+            # not turn about its own axis here).
+            residual_el = self._wall_memory.elastic_at(self.cup, self.t_s)
+            if residual_el > 0.0:
+                diameter -= self.cup.squeeze_for_force_m(residual_el, self.damage.irreversible)
         y_off = rel[1]
         near_gap = 0.5 * w - abs(y_off) - 0.5 * diameter
         if near_gap >= 0.0:
             return
         if w <= diameter:
             grasp.squeeze_m = diameter - w
+            resume_wall(grasp, self.cup, residual_el, self.damage.irreversible)
             self.grasp = grasp
             self.mode = CupMode.GRASPED
             self._shift_cup_along_closing_axis(-y_off)
@@ -523,10 +547,15 @@ class SimWorld:
             track.release_height_m = max(0.0, bottom_z)
         self._was_gripping = gripping
 
+    def _remember_wall(self) -> None:
+        if self.grasp is not None:
+            self._wall_memory = WallMemory.of(self.grasp, self.cup, self.t_s)
+
     def _set_down(self) -> None:
         axis = self.cup_axis
         tilt = math.acos(max(-1.0, min(1.0, axis[2])))
         fall = self.track.release_height_m or 0.0
+        self._remember_wall()
         self.grasp = None
         self.cup_velocity = [0.0, 0.0, 0.0]
         if tilt > self.config.tip_tilt_rad or fall > self.config.tip_fall_height_m:
@@ -549,6 +578,7 @@ class SimWorld:
         if self.track.release_height_m is None and self.track.lifted:
             self.track.release_height_m = max(0.0, self._lowest_point_z())
         self._fall_start_z = max(0.0, self._lowest_point_z())
+        self._remember_wall()
         self.grasp = None
         self.mode = CupMode.FALLING
 
