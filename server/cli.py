@@ -25,6 +25,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "server.serve",
     "server.jobs.cli",
     "storage.fsck",
+    "storage.compact",
     "storage.index.reindex",
     "server.commands.evaluate",
     "server.train_cli",

@@ -25,7 +25,11 @@ def recover_dataset(root: Path) -> tuple[str, ...]:
     """Repair ``root`` if it holds a staged episode; returns the repair's actions (empty: nothing to do).
 
     Must run before a writer opens ``root`` (the repair takes the dataset's lock)."""
+    from storage.compact import remove_leftovers
+
     root = Path(root)
+    for leftover in remove_leftovers(root):  # an interrupted purge's copy (the live dataset is whole)
+        log.warning("removed %s, left by an interrupted purge", leftover)
     if not (root / layout.INFO_PATH).is_file() or not staged_episode_dirs(root):
         return ()
     from storage.fsck import repair
@@ -37,10 +41,12 @@ def recover_dataset(root: Path) -> tuple[str, ...]:
 
 
 def sync_index(index: Any, root: Path) -> bool:
-    """Reindex ``root`` when the index has fewer of its episodes than the dataset; returns whether it did."""
+    """Reindex ``root`` when the index has fewer of its episodes than the dataset, or has not followed a
+    purge of it yet (``storage.index.compaction``); returns whether it did."""
     from sqlalchemy import func, select
 
     from storage.dataset import load_info
+    from storage.index.compaction import pending_compactions
     from storage.index.models import Dataset, Episode
     from storage.index.reindex import reader_source, reindex, root_key
 
@@ -52,9 +58,14 @@ def sync_index(index: Any, root: Path) -> bool:
         indexed = session.execute(
             select(func.count(Episode.id)).join(Dataset, Dataset.id == Episode.dataset_id)
             .where(Dataset.root_path == root_key(root))).scalar_one()
-    if indexed >= on_disk:
+        row = session.execute(select(Dataset).where(Dataset.root_path == root_key(root))).scalar_one_or_none()
+        behind = row is not None and bool(pending_compactions(row, root))
+    if indexed >= on_disk and not behind:
         return False
     source = reader_source(root)
     index.run(lambda session: reindex(session, root, source))
-    log.warning("indexed %d episode(s) of %s that the index lacked", on_disk - indexed, root)
+    if behind:
+        log.warning("the index followed a purge of %s (labels moved with their episodes)", root)
+    else:
+        log.warning("indexed %d episode(s) of %s that the index lacked", on_disk - indexed, root)
     return True

@@ -650,6 +650,26 @@ class DatasetWriter:
         _write_deleted(self.root, deleted)
 
 
+    def purge_deleted(self) -> Any:
+        """Physically remove the soft-deleted episodes and renumber the rest (``storage.compact``);
+        returns its ``PurgeReport``. Refused while an episode is being recorded."""
+        from storage.compact import purge_deleted
+
+        with self._lock:
+            if self._episode is not None:
+                raise DatasetError(f"episode {self._episode.index} is being recorded; purge after it is "
+                                   "saved or discarded")
+            if self._encoder_process is not None:  # it holds the old tree's lock; a new one starts on demand
+                self._encoder_process.close()
+                self._encoder_process = None
+            report = purge_deleted(self.root, lock_held=True, wall_clock=self._wall)
+            if report.lock_fd is not None:  # the new tree's lock, taken before the swap
+                self._release_lock()
+                self._lock_fd = report.lock_fd
+            self._state = load_state(self.root)
+        return report
+
+
 def load_deleted(root: Path) -> dict[int, dict[str, Any]]:
     path = root / layout.DELETED_PATH
     if not path.is_file():

@@ -70,7 +70,7 @@ def test_every_pooled_connection_has_wal_foreign_keys_and_busy_timeout(db: Index
 
 def test_models_match_the_head_migration(db: IndexDB) -> None:
     with db.engine.connect() as conn:
-        assert current_revision(conn) == head_revision() == "0005_i11"
+        assert current_revision(conn) == head_revision() == "0006_i16"
         context = MigrationContext.configure(conn, opts={"compare_type": True})
         assert compare_metadata(context, Base.metadata) == []
         inspector = inspect(conn)

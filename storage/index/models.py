@@ -148,6 +148,8 @@ class Dataset(Base):
     fps: Mapped[float] = mapped_column(Float)
     features: Mapped[dict[str, Any]]
     codebase_version: Mapped[str] = mapped_column(String(32))
+    compaction_id: Mapped[str | None] = mapped_column(String(64))
+    """The last purge of the dataset (``storage.compact``) the index has applied (issue #16)."""
     created_at: Mapped[datetime]
     updated_at: Mapped[datetime]
 

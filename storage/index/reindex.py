@@ -30,6 +30,7 @@ import numpy as np
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from storage.index.compaction import apply_compactions, latest_compaction_id
 from storage.index.db import IndexDatabaseError, default_url
 from storage.index.models import CollectionMode, Dataset, Episode, EpisodeStatus, Label, Outcome
 from storage.index.repo import IndexRequestError, coerce_enum, utc_now
@@ -135,9 +136,11 @@ def ensure_dataset(
     dataset = session.execute(select(Dataset).where(Dataset.root_path == key)).scalar_one_or_none()
     if dataset is None:
         dataset = Dataset(root_path=key, created_at=at, updated_at=at, name=info.name, fps=info.fps,
-                          features=dict(info.features), codebase_version=info.codebase_version)
+                          features=dict(info.features), codebase_version=info.codebase_version,
+                          compaction_id=latest_compaction_id(root))
         session.add(dataset)
     else:
+        apply_compactions(session, dataset, root, at)  # a purge the index has not followed yet
         for name, value in (("name", info.name), ("fps", info.fps), ("features", dict(info.features)),
                             ("codebase_version", info.codebase_version)):
             if getattr(dataset, name) != value:

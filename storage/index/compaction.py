@@ -1,0 +1,87 @@
+"""The index follows a purge (``storage.compact``): labels, screening and flags stay with their episodes.
+
+A purge renumbers a dataset's episodes on disk and appends the old → new map to the dataset's
+``meta/reflex_station/compactions.json``. ``apply_compactions`` replays, in one transaction, every
+compaction the index has not applied yet (``datasets.compaction_id`` names the last one applied):
+
+* a purged episode's row moves to an archive dataset row of that purge (root
+  ``<root>#purged-<id>``, name ``<name> (purged <id[:8]>)``), status ``missing``, keeping its old
+  index, its labels and their audit (labels are never deleted);
+* every kept row takes its new index (ascending, so no two rows ever share one); row ids do not
+  change, so labels, screened selections (which name row ids) and the ``interrupted`` flag follow.
+
+``ensure_dataset`` calls it on every index write (the recorder's per-save upsert, ``reindex``), so an
+index that was not reachable during a purge catches up on the next write; a dataset row created after
+a purge starts at that purge (its episodes are already numbered the new way).
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from pathlib import Path
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from storage.compact import Compaction, load_compactions
+from storage.index.models import Dataset, Episode, EpisodeStatus
+
+
+def latest_compaction_id(root: Path | str) -> str | None:
+    done = load_compactions(Path(root))
+    return done[-1].id if done else None
+
+
+def pending_compactions(dataset: Dataset, root: Path | str) -> list[Compaction]:
+    done = load_compactions(Path(root))
+    ids = [c.id for c in done]
+    if dataset.compaction_id is None:
+        return done
+    if dataset.compaction_id not in ids:
+        return []  # a history this dataset never had (e.g. an index row of a copied dataset): leave it
+    return done[ids.index(dataset.compaction_id) + 1:]
+
+
+def _archive(session: Session, dataset: Dataset, c: Compaction, at: datetime) -> Dataset:
+    key = f"{dataset.root_path}#purged-{c.id}"
+    row = session.execute(select(Dataset).where(Dataset.root_path == key)).scalar_one_or_none()
+    if row is None:
+        row = Dataset(root_path=key, name=f"{dataset.name} (purged {c.id[:8]})"[:255], fps=dataset.fps,
+                      features=dict(dataset.features), codebase_version=dataset.codebase_version,
+                      created_at=at, updated_at=at)
+        session.add(row)
+        session.flush()
+    return row
+
+
+def apply_compaction(session: Session, dataset: Dataset, c: Compaction, at: datetime) -> None:
+    rows = {ep.episode_index: ep for ep in session.execute(
+        select(Episode).where(Episode.dataset_id == dataset.id)).scalars()}
+    gone = [rows[old] for old in c.purged if old in rows]
+    if gone:
+        archive = _archive(session, dataset, c, at)
+        for ep in gone:
+            ep.dataset_id = archive.id
+            ep.status = EpisodeStatus.MISSING.value
+            ep.extra = {**(ep.extra or {}), "purged": {"compaction": c.id, "at_wall_s": c.at_wall_s,
+                                                       "episode_index": ep.episode_index}}
+            ep.updated_at = at
+        session.flush()
+    for old in sorted(c.renumbered):
+        new = c.renumbered[old]
+        ep = rows.get(old)
+        if ep is not None and new != old:
+            ep.episode_index = new  # new < old, and every smaller old index has moved already
+            ep.updated_at = at
+            session.flush()
+    dataset.compaction_id = c.id
+    dataset.updated_at = at
+    session.flush()
+
+
+def apply_compactions(session: Session, dataset: Dataset, root: Path | str, at: datetime) -> list[str]:
+    """Apply the purges of ``root`` the index lacks; returns their ids (empty: up to date)."""
+    pending = pending_compactions(dataset, root)
+    for c in pending:
+        apply_compaction(session, dataset, c, at)
+    return [c.id for c in pending]
