@@ -189,3 +189,36 @@ def test_purge_cli(tmp_path, capsys):
     assert "purged episodes [0]" in capsys.readouterr().out
     assert DatasetReader(root).total_episodes == 3
     assert main(["purge", str(tmp_path / "nothing-here")]) == 2
+
+
+def test_lerobot_loads_the_purged_dataset_with_the_right_frames(tmp_path):
+    """The real lerobot 0.6.1: N-1 episodes, each with its own frames, images and task after the purge."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "lerobot_compat"))
+    from test_storage_helpers import frame
+    from venv_helper import run_check, venv_python
+
+    python = venv_python(build=False)
+    if python is None:
+        pytest.skip("the lerobot 0.6.1 venv is not built (tests/test_lerobot_compat.py builds it)")
+    root = tmp_path / "ds"
+    lengths, tasks = (9, 6, 7), ("grasp the cup", "grasp the egg", "grasp the plum")
+    with DatasetWriter(root, small_features(), enums=enums()) as w:
+        for e, n in enumerate(lengths):
+            record(w, e, n, task=tasks[e])
+        w.delete_episode(1)
+        w.purge_deleted()
+    arrays = {}
+    for new, old in enumerate((0, 2)):
+        frames = [frame(old, i, small_features()) for i in range(lengths[old])]
+        arrays[f"ep{new}/task"] = np.array(tasks[old])
+        arrays[f"ep{new}/observation.state"] = np.stack([f["observation.state"] for f in frames])
+        arrays[f"ep{new}/action"] = np.stack([f["action"] for f in frames])
+        for key, spec in small_features().items():
+            if spec.is_video:
+                arrays[f"ep{new}/{key}"] = np.stack([image(spec.shape, old, i) for i in range(lengths[old])])
+    np.savez(tmp_path / "expected.npz", **arrays)
+    summary = run_check(python, [root], f"--expected={root}={tmp_path / 'expected.npz'}", timeout=900)
+    assert summary["ok"], summary
+    check = summary["lerobot_checks"][0]
+    assert check["episodes"] == 2 and check["frames"] == lengths[0] + lengths[2]
+    assert check["decoded_images"] == (lengths[0] + lengths[2]) * 4
