@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -202,6 +203,73 @@ class RecordingMixin:
                 for lb in ep.labels
             ]
             return out
+
+    # --- deleting and purging episodes (issue #16) ---------------------------------------------------
+
+    def _episode_root(self, episode_id: int) -> tuple[Any, int]:
+        from storage.index.models import Episode, EpisodeStatus
+
+        with self._index.session() as session:
+            ep = session.get(Episode, episode_id)
+            if ep is None:
+                raise LookupError(f"no episode with id {episode_id}")
+            if ep.status == EpisodeStatus.MISSING.value:
+                raise RuntimeConflict(f"episode {episode_id} is not on disk any more (missing or purged)")
+            return ep.dataset.root_path, ep.episode_index
+
+    def _with_writer(self, root: Any, action: Any) -> Any:
+        """Run ``action(writer)`` with the station's own writer for its dataset (under the runtime
+        lock, so no save interleaves), else with a writer opened for the call (409 when locked)."""
+        from storage.writer import DatasetWriter
+
+        root = Path(root)
+        with self._lock:
+            if self._writer is not None and root.resolve() == self.dataset_root.resolve():
+                return action(self._writer)
+        with DatasetWriter(root) as writer:
+            return action(writer)
+
+    def set_episode_deleted(self, episode_id: int, deleted: bool, reason: str = "") -> dict[str, Any]:
+        """Soft-delete (or restore) an episode: it leaves queues, screening and training; lerobot still
+        loads it until a purge. The index's status follows at once."""
+        from storage.index.models import Episode, EpisodeStatus
+
+        root, index = self._episode_root(episode_id)
+        self._with_writer(root, lambda w: w.delete_episode(index, reason=reason) if deleted
+                          else w.restore_episode(index))
+        status = EpisodeStatus.DELETED if deleted else EpisodeStatus.ACTIVE
+
+        def mark(session: Any) -> None:
+            session.get(Episode, episode_id).status = status.value
+
+        self._index.run(mark)
+        return {"id": episode_id, "episode_index": index, "status": status.value}
+
+    def purge_dataset(self, dataset_id: int) -> dict[str, Any]:
+        """Physically remove a dataset's soft-deleted episodes (``storage.compact``); the index follows."""
+        from storage.index.models import Dataset
+        from storage.recovery import sync_index
+
+        with self._index.session() as session:
+            ds = session.get(Dataset, dataset_id)
+            if ds is None:
+                raise LookupError(f"no dataset with id {dataset_id}")
+            root = ds.root_path
+        if "#purged-" in root:
+            raise RuntimeConflict(f"dataset {dataset_id} is the archive of a purge, not a dataset on disk")
+        with self._lock:
+            if self._recording is not None and self._writer is not None \
+                    and Path(root).resolve() == self.dataset_root.resolve():
+                raise RuntimeConflict(f"episode {self._recording['episode_index']} is being recorded; "
+                                      "purge after it is saved or discarded")
+        report = self._with_writer(root, lambda w: w.purge_deleted())
+        c = report.compaction
+        if c is not None:
+            sync_index(self._index, Path(root))
+        return {"dataset_id": dataset_id, "purged": [] if c is None else list(c.purged),
+                "episodes": None if c is None else c.episodes_after,
+                "renumbered": {} if c is None else {str(k): v for k, v in c.renumbered.items() if k != v},
+                "compaction": None if c is None else c.id, "summary": report.line()}
 
     def _record_frame(
         self, rig: _Rig, state: FollowerState, leader, record: StepRecord | None, leader_gripper_mm: float

@@ -222,3 +222,46 @@ def test_lerobot_loads_the_purged_dataset_with_the_right_frames(tmp_path):
     check = summary["lerobot_checks"][0]
     assert check["episodes"] == 2 and check["frames"] == lengths[0] + lengths[2]
     assert check["decoded_images"] == (lengths[0] + lengths[2]) * 4
+
+
+def test_delete_restore_and_purge_over_rest(tmp_path):
+    import time
+
+    from server.app import ServerSettings, create_app
+    from server.runtime import RuntimeConfig
+    from server.testing import add_user, loopback_client
+
+    op = add_user(tmp_path, "op", "operator")
+    adm = add_user(tmp_path, "adm", "admin")
+    app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=tmp_path)))
+    root = tmp_path / "datasets" / "station"
+    with loopback_client(app, op) as c:
+        for n in range(3):
+            assert c.post("/api/recording/start", json={"task": f"take {n}"}).status_code == 200
+            time.sleep(0.5)
+            assert c.post("/api/recording/stop").status_code == 200
+        ids = {e["episode_index"]: e["id"] for e in c.get("/api/episodes").json()["episodes"]}
+        r = c.post(f"/api/episodes/{ids[1]}/delete", json={"reason": "bumped"})
+        assert r.json()["status"] == "deleted" and DatasetReader(root).episode(1).deleted
+        assert c.post(f"/api/episodes/{ids[1]}/restore").json()["status"] == "active"
+        assert c.post(f"/api/episodes/{ids[1]}/delete").status_code == 200
+        assert c.post("/api/episodes/999999/delete").status_code == 404
+        (dataset_id,) = [d["id"] for d in c.get("/api/admin/datasets", headers=adm).json()["datasets"]]
+        assert c.post(f"/api/datasets/{dataset_id}/purge").status_code == 403  # operators cannot purge
+        assert c.post("/api/recording/start", json={"task": "open"}).status_code == 200
+        r = c.post(f"/api/datasets/{dataset_id}/purge", headers=adm)
+        assert r.status_code == 409 and "being recorded" in r.text
+        c.post("/api/recording/discard")
+        r = c.post(f"/api/datasets/{dataset_id}/purge", headers=adm)
+        assert r.status_code == 200, r.text
+        assert r.json()["purged"] == [1] and r.json()["episodes"] == 2 and r.json()["renumbered"] == {"2": 1}
+        listed = {e["id"]: e for e in c.get("/api/episodes").json()["episodes"]}
+        assert listed[ids[2]]["episode_index"] == 1 and listed[ids[2]]["task"] == "take 2"
+        assert listed[ids[1]]["status"] == "missing"
+        assert listed[ids[1]]["dataset"].startswith("station (purged")
+        assert c.post("/api/recording/start", json={"task": "after"}).json()["episode_index"] == 2
+        assert c.post("/api/recording/stop").status_code == 200
+        assert c.post(f"/api/episodes/{ids[1]}/delete").status_code == 409  # purged: not on disk
+    reader = DatasetReader(root)
+    assert [reader.episode(i).task for i in range(3)] == ["take 0", "take 2", "after"]
+    assert fsck.check(root).clean

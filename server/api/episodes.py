@@ -4,13 +4,28 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, HTTPException, Path
+from fastapi import APIRouter, Body, Depends, HTTPException, Path
+from pydantic import BaseModel, ConfigDict, Field
 
-from server.api.deps import runtime, staff
-from server.auth import Principal
+from server.api.deps import operator, principal, runtime, staff
+from server.auth import Principal, Role
+from server.fields import Text
 
 router = APIRouter()
 Runtime = Annotated[Any, Depends(runtime)]
+Id = Annotated[int, Path(ge=1, le=2**63 - 1)]
+
+
+class DeleteBody(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    reason: Text = Field("", max_length=2000)
+
+
+def admin_only(who: Annotated[Principal, Depends(principal)]) -> Principal:
+    """A purge cannot be undone: admins only."""
+    if not who.has(Role.ADMIN):
+        raise HTTPException(403, f"user {who.name!r} has role {who.role.value!r}; a purge is for admins only")
+    return who
 
 
 @router.get("/episodes")
@@ -29,3 +44,31 @@ def get_episode(
     if ep is None:
         raise HTTPException(404, f"no episode with id {episode_id}")
     return ep
+
+
+def _lookup(fn: Any, *args: Any) -> dict[str, Any]:
+    try:
+        return fn(*args)
+    except LookupError as exc:
+        raise HTTPException(404, str(exc)) from None
+
+
+@router.post("/episodes/{episode_id}/delete")
+def delete_episode(episode_id: Id, who: Annotated[Principal, Depends(operator)], rt: Runtime,
+                   body: Annotated[DeleteBody | None, Body()] = None) -> dict[str, Any]:
+    """Soft delete: out of labeling queues, screening and training; undone by ``restore``. lerobot
+    still loads the episode until ``POST /api/datasets/{id}/purge``."""
+    return _lookup(rt.set_episode_deleted, episode_id, True, (body or DeleteBody()).reason)
+
+
+@router.post("/episodes/{episode_id}/restore")
+def restore_episode(episode_id: Id, who: Annotated[Principal, Depends(operator)],
+                    rt: Runtime) -> dict[str, Any]:
+    return _lookup(rt.set_episode_deleted, episode_id, False)
+
+
+@router.post("/datasets/{dataset_id}/purge")
+def purge_dataset(dataset_id: Id, who: Annotated[Principal, Depends(admin_only)],
+                  rt: Runtime) -> dict[str, Any]:
+    """Physically remove the dataset's soft-deleted episodes and renumber the rest (irreversible)."""
+    return _lookup(rt.purge_dataset, dataset_id)
