@@ -133,6 +133,7 @@ class TrainConfig:
     steps: int
     seed: int = 42
     selection: int | None = None
+    include_interrupted: bool = False  # train on episodes recovered after a crash/kill too (#16)
     data_dir: str = "station-data"
     db_url: str | None = None
     policy: PolicyConfig = field(default_factory=PolicyConfig)

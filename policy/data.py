@@ -2,6 +2,8 @@
 
 * ``resolve_source``: a dataset by path or name (``DATA_DIR/datasets/NAME`` or the index's name), an
   optional screened selection from the index (``curated_selections``) restricting its episodes.
+  Episodes flagged ``interrupted`` (partial episodes recovered after a crash or kill: the sidecar
+  record says ``recovered``, which the index mirrors) are left out unless ``include_interrupted``.
 * ``check_dataset``: clear errors for a missing stream, a wrong state/action shape, an empty dataset.
 * ``split_episodes``: an episode-level train/validation split under a seed.
 * ``Normalization``: mean/std of state and action aggregated from the training episodes' per-episode
@@ -46,11 +48,13 @@ class DataSource:
     episodes: tuple[int, ...]  # active (non-deleted) episodes to use, dataset order
     selection_id: int | None = None
     name: str = ""
+    interrupted_excluded: tuple[int, ...] = ()  # interrupted episodes left out (include_interrupted=False)
 
 
 def resolve_source(dataset: str, *, data_dir: str | Path = "station-data", db_url: str | None = None,
-                   selection: int | None = None) -> DataSource:
-    """Find the dataset (a path, ``DATA_DIR/datasets/NAME``, or a name in the index) and its episodes."""
+                   selection: int | None = None, include_interrupted: bool = False) -> DataSource:
+    """Find the dataset (a path, ``DATA_DIR/datasets/NAME``, or a name in the index) and its episodes
+    (without interrupted ones unless ``include_interrupted``)."""
     data_dir = Path(data_dir)
     url = db_url
     candidate = Path(dataset)
@@ -69,9 +73,19 @@ def resolve_source(dataset: str, *, data_dir: str | Path = "station-data", db_ur
     except DatasetError as exc:
         raise DataError(f"dataset {root}: {exc}") from exc
     episodes = tuple(reader.active_episode_indices())
+    interrupted = set(interrupted_episodes(reader))
     if selection is not None:
-        episodes = _selection_episodes(selection, root, url or _default_url(data_dir), set(episodes))
-    return DataSource(root=root.resolve(), episodes=episodes, selection_id=selection, name=root.name)
+        chosen, flagged = _selection_episodes(selection, root, url or _default_url(data_dir), set(episodes))
+        episodes, interrupted = chosen, interrupted | flagged
+    excluded = () if include_interrupted else tuple(e for e in episodes if e in interrupted)
+    episodes = tuple(e for e in episodes if e not in excluded)
+    return DataSource(root=root.resolve(), episodes=episodes, selection_id=selection, name=root.name,
+                      interrupted_excluded=excluded)
+
+
+def interrupted_episodes(reader: DatasetReader) -> list[int]:
+    """Episodes recovered from a crash or kill (their sidecar record's report says ``recovered``)."""
+    return [e for e in range(reader.total_episodes) if (reader.episode(e).report or {}).get("recovered")]
 
 
 def _default_url(data_dir: Path) -> str:
@@ -103,7 +117,9 @@ def _root_from_index(name: str, url: str) -> Path | None:
     return Path(rows[0].root_path) if rows else None
 
 
-def _selection_episodes(selection: int, root: Path, url: str, active: set[int]) -> tuple[int, ...]:
+def _selection_episodes(selection: int, root: Path, url: str, active: set[int]
+                        ) -> tuple[tuple[int, ...], set[int]]:
+    """The selection's episode indices in ``root``, and those of them the index flags interrupted."""
     from sqlalchemy import select
 
     from storage.index.adjudication import CuratedSelection
@@ -115,9 +131,10 @@ def _selection_episodes(selection: int, root: Path, url: str, active: set[int]) 
         if sel is None:
             raise DataError(f"selection {selection} not found in the index {url}")
         ids = list(sel.selected_episode_ids)
-        rows = s.execute(select(Episode.id, Episode.episode_index, Dataset.root_path)
+        rows = s.execute(select(Episode.id, Episode.episode_index, Dataset.root_path, Episode.interrupted)
                          .join(Dataset, Episode.dataset_id == Dataset.id).where(Episode.id.in_(ids))).all()
     by_id = {r.id: (r.episode_index, r.root_path) for r in rows}
+    flagged = {r.episode_index for r in rows if r.interrupted}
     key = root_key(root)
     others = sorted({p for _, p in by_id.values() if p != key})
     if others:
@@ -129,7 +146,7 @@ def _selection_episodes(selection: int, root: Path, url: str, active: set[int]) 
         raise DataError(f"selection {selection}: episodes {gone} of {root} are deleted or missing")
     if not chosen:
         raise DataError(f"selection {selection} selects no episode of {root}")
-    return tuple(chosen)
+    return tuple(chosen), flagged
 
 
 def check_dataset(reader: DatasetReader, cfg: PolicyConfig, episodes: Sequence[int]) -> None:

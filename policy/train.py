@@ -250,7 +250,11 @@ def run_training(cfg: TrainConfig, on_progress: ProgressFn | None = None, *,
     if saved is not None:
         _check_resumable(cfg, saved.config)
 
-    source = resolve_source(cfg.dataset, data_dir=cfg.data_dir, db_url=cfg.db_url, selection=cfg.selection)
+    source = resolve_source(cfg.dataset, data_dir=cfg.data_dir, db_url=cfg.db_url, selection=cfg.selection,
+                            include_interrupted=cfg.include_interrupted)
+    if source.interrupted_excluded and stream is not None:
+        stream.write(f"train: left out interrupted episodes {list(source.interrupted_excluded)} "
+                     "(partial, recovered after a crash or kill; --include-interrupted keeps them)\n")
     reader = DatasetReader(source.root)
     pcfg = cfg.policy
     check_dataset(reader, pcfg, source.episodes)
@@ -297,7 +301,8 @@ def run_training(cfg: TrainConfig, on_progress: ProgressFn | None = None, *,
         _truncate_progress(run_dir / PROGRESS, start_step)
 
     dataset_record = {"fingerprint": fingerprint, "selection_id": source.selection_id,
-                      "train_episodes": train_eps, "val_episodes": val_eps}
+                      "train_episodes": train_eps, "val_episodes": val_eps,
+                      "interrupted_excluded": list(source.interrupted_excluded)}
     config_record = {"policy": to_jsonable(pcfg), "train": cfg.to_json(), "parameters": n_params}
     progress = ProgressWriter(run_dir, cfg.seed, cfg.steps, stream)
     if stream is not None:

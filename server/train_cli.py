@@ -36,7 +36,8 @@ def build_config(args: argparse.Namespace, seed: int) -> Any:
 
     policy, optim, default_batch = preset(args.preset, args.inputs)
     cfg = TrainConfig(dataset=args.dataset, out=args.out, steps=args.steps, seed=seed,
-                      selection=args.selection, data_dir=args.data_dir, db_url=args.db, policy=policy,
+                      selection=args.selection, include_interrupted=args.include_interrupted,
+                      data_dir=args.data_dir, db_url=args.db, policy=policy,
                       optim=optim,
                       dyn_loss=args.dyn_loss, batch=args.batch or default_batch, device=args.device,
                       resume=args.resume, cache_dir=args.cache_dir, threads=args.threads)
@@ -81,6 +82,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--dataset", required=True,
                    help="dataset path, or a name under DATA_DIR/datasets or in the index")
     p.add_argument("--selection", type=int, help="a screened selection id from the index (its episodes only)")
+    p.add_argument("--include-interrupted", action="store_true",
+                   help="also train on episodes flagged interrupted (partial, recovered after a crash or "
+                   "kill); left out by default")
     p.add_argument("--preset", choices=("cpu", "paper"), default="cpu",
                    help="cpu: small, 96x128 (trains on 2 cores); paper: the paper's 18M ACT at 480x640")
     p.add_argument("--dyn-loss", type=float, default=0.0, metavar="LAMBDA",

@@ -166,6 +166,8 @@ class TrainParams:
     ckpt_every: Annotated[int | None, Field(ge=1)] = None
     overrides: Annotated[list[Override], Field(max_length=64)] = field(default_factory=list)
     """``KEY=VALUE`` config overrides passed as ``--set`` (e.g. ``dim_model=64``)."""
+    include_interrupted: bool = False
+    """Also train on episodes flagged interrupted (partial, recovered after a crash); out by default."""
 
 
 def _train_runs(params: TrainParams, run_dir: Path) -> list[Path]:
@@ -178,14 +180,18 @@ def _check_train(params: TrainParams, ctx: JobContext) -> None:
         raise ParamError(("seeds",), "seeds repeat")
     if params.variant == "screened-manual" and params.selection_id is None:
         raise ParamError(("selection_id",), "the screened-manual variant trains on a screened selection")
-    resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id)
+    resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id,
+                   include_interrupted=params.include_interrupted)
 
 
 def _train_command(params: TrainParams, ctx: JobContext) -> list[str]:
-    source = resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id)
+    source = resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id,
+                            include_interrupted=params.include_interrupted)
     argv = _cli(ctx, "train", "--dataset", str(source.root))
     if params.selection_id is not None:
         argv += ["--selection", str(params.selection_id)]
+    if params.include_interrupted:
+        argv += ["--include-interrupted"]
     argv += [
         "--preset",
         params.preset,
@@ -280,6 +286,8 @@ class LerobotTrainParams:
     log_freq: Annotated[int, Field(ge=1)] = 10
     save_freq: Annotated[int | None, Field(ge=1)] = None
     extra_args: Annotated[list[LerobotArg], Field(max_length=64)] = field(default_factory=list)
+    include_interrupted: bool = False
+    """Also train on episodes flagged interrupted (partial, recovered after a crash); out by default."""
 
 
 def _check_lerobot(params: LerobotTrainParams, ctx: JobContext) -> None:
@@ -299,7 +307,8 @@ def _check_lerobot(params: LerobotTrainParams, ctx: JobContext) -> None:
         )
     if params.policy == "act" and params.chunk_size > 1000:
         raise ParamError(("chunk_size",), "too large")
-    source = resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id)
+    source = resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id,
+                            include_interrupted=params.include_interrupted)
     if params.variant == "tactile-images" and len(_present(source.root, _tactile_video_keys())) < 2:
         raise ParamError(
             ("variant",), f"{source.name} has no tactile videos to train the tactile-images variant on"
@@ -307,7 +316,8 @@ def _check_lerobot(params: LerobotTrainParams, ctx: JobContext) -> None:
 
 
 def _lerobot_command(params: LerobotTrainParams, ctx: JobContext) -> list[str]:
-    source = resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id)
+    source = resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id,
+                            include_interrupted=params.include_interrupted)
     drop = [] if params.variant == "tactile-images" else _present(source.root, _tactile_video_keys())
     assert ctx.lerobot_python is not None
     run = ctx.run_dir

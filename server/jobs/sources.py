@@ -1,7 +1,9 @@
 """What a job trains on or exports: a dataset (by index name or path) or a screened selection.
 
 ``resolve_source`` answers with the dataset root and the episode indices to use, or raises a
-``ParamError`` naming the field (``dataset``, ``selection_id`` or ``episodes``).
+``ParamError`` naming the field (``dataset``, ``selection_id`` or ``episodes``). Episodes the index
+flags ``interrupted`` (partial, recovered after a crash or kill) are left out of a dataset's or a
+selection's episodes unless ``include_interrupted``; an explicit ``episodes`` list is taken as given.
 """
 
 from __future__ import annotations
@@ -42,12 +44,26 @@ def _dataset_root(index: Any, data_dir: Path, dataset: str) -> tuple[Path, str]:
     )
 
 
+def _interrupted(index: Any, root: Path) -> set[int]:
+    """Episode indices of ``root`` the index flags interrupted (empty when it does not know ``root``)."""
+    from sqlalchemy import select
+
+    from storage.index.models import Dataset, Episode
+    from storage.index.reindex import root_key
+
+    with index.session() as session:
+        return set(session.execute(
+            select(Episode.episode_index).join(Dataset, Dataset.id == Episode.dataset_id)
+            .where(Dataset.root_path == root_key(root), Episode.interrupted.is_(True))).scalars())
+
+
 def resolve_source(
     index: Any,
     data_dir: Path,
     dataset: str | None,
     selection_id: int | None,
     episodes: list[int] | None = None,
+    include_interrupted: bool = False,
 ) -> Source:
     from sqlalchemy import select
 
@@ -79,7 +95,11 @@ def resolve_source(
             raise ParamError(("selection_id",), f"selection {selection_id} spans {len(roots)} datasets")
         _, ds = next(iter(by_id.values()))
         root, name = Path(ds.root_path), ds.name
-        indices = [by_id[i][0].episode_index for i in sel.selected_episode_ids]
+        indices = [by_id[i][0].episode_index for i in sel.selected_episode_ids
+                   if include_interrupted or not by_id[i][0].interrupted]
+        if not indices:
+            raise ParamError(("selection_id",), f"selection {selection_id} holds only interrupted episodes "
+                             "(pass include_interrupted to use them)")
     else:
         assert dataset is not None
         root, name = _dataset_root(index, data_dir, dataset)
@@ -87,7 +107,10 @@ def resolve_source(
     try:
         reader = DatasetReader(root)
         if not indices:
-            indices = [e.index for e in reader.episodes() if not e.deleted]
+            flagged = set() if include_interrupted else _interrupted(index, root)
+            indices = [e.index for e in reader.episodes() if not e.deleted
+                       and (include_interrupted or not (e.report or {}).get("recovered"))
+                       and e.index not in flagged]
         lengths = [reader.episode(i).length for i in indices]
     except (DatasetError, KeyError, IndexError) as exc:
         field = "episodes" if episodes is not None else ("selection_id" if selection_id else "dataset")
