@@ -201,9 +201,6 @@ def register(subparsers: Any) -> None:
         help="3D view (viser) port, always on 127.0.0.1 (default: --port + 1; 0 disables it)",
     )
     serve.add_argument(
-        "--auth", action="store_true", help="accepted for old scripts: authentication is always on"
-    )
-    serve.add_argument(
         "--allowed-host", action="append", metavar="NAME",
         help="another Host name the station answers to (besides loopback and --host); repeatable",
     )

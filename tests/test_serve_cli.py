@@ -86,3 +86,12 @@ def test_url_is_printed_once_the_server_answers(tmp_path: Path) -> None:
     assert proc.returncode in (0, 130)
     assert "Traceback" not in proc.stderr.read()
 
+
+
+def test_the_old_auth_flag_is_gone() -> None:
+    """Authentication is always on; ``--auth`` did nothing, so it is refused rather than accepted."""
+    from server.cli import build_parser
+
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(["serve", "--auth"])
+    assert exc.value.code == 2
