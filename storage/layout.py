@@ -9,7 +9,8 @@ so saving an episode only adds files and never rewrites a saved one.
 Sidecar (ignored by lerobot): ``meta/reflex_station.json`` (dataset-level: schema owner, enum code
 maps, camera timing links, encoder), ``meta/reflex_station/episodes/chunk-XXX/episode-XXXXXX.json``
 (one immutable record per episode: collection metadata and the recording report) and
-``meta/reflex_station/deleted.json`` (soft deletions, replaced atomically).
+``meta/reflex_station/deleted.json`` (soft deletions, replaced atomically) and
+``meta/reflex_station/compactions.json`` (each purge's old → new episode map, ``storage.compact``).
 Staging (never read by lerobot): ``.staging/episode-XXXXXX/``.
 """
 

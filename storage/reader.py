@@ -2,7 +2,8 @@
 
 Only committed episodes (``0..info.total_episodes-1``) are visible. Soft-deleted episodes are listed
 with ``deleted=True`` (filter with ``episodes(include_deleted=False)``); lerobot itself still sees
-them — pass ``active_episode_indices()`` as lerobot's ``episodes=`` / ``--dataset.episodes`` to skip.
+them until a purge (``storage.compact``) removes them — before that, pass ``active_episode_indices()``
+as lerobot's ``episodes=`` / ``--dataset.episodes`` to skip them.
 """
 
 from __future__ import annotations

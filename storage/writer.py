@@ -635,7 +635,8 @@ class DatasetWriter:
         return load_deleted(self.root)
 
     def delete_episode(self, episode: int, reason: str = "") -> None:
-        """Soft-delete: mark the episode deleted in the sidecar (files untouched; ``restore_episode``)."""
+        """Soft-delete: mark the episode deleted in the sidecar (files untouched; ``restore_episode``;
+        ``purge_deleted`` removes it from the LeRobot files)."""
         e = self._check_index(episode)
         deleted = load_deleted(self.root)
         deleted[e] = {"deleted_wall_s": self._wall(), "reason": reason}
