@@ -36,6 +36,8 @@ class RecordingMixin:
             self._refuse_if_estopped("start recording")
             if self._recording is not None:
                 raise RuntimeConflict(f"episode {self._recording['episode_index']} is already recording")
+            if getattr(self, "_purging", False):
+                raise RuntimeConflict("a purge of the dataset is running; record when it is done")
             return self._start_recording_locked(task, operator, extra or {}, mode)
 
     def _start_recording_locked(self, task: str, operator: str, extra: dict[str, Any],
@@ -257,12 +259,26 @@ class RecordingMixin:
             root = ds.root_path
         if "#purged-" in root:
             raise RuntimeConflict(f"dataset {dataset_id} is the archive of a purge, not a dataset on disk")
+        from storage.writer import DatasetWriter
+
         with self._lock:
-            if self._recording is not None and self._writer is not None \
-                    and Path(root).resolve() == self.dataset_root.resolve():
+            own = self._writer if self._writer is not None and \
+                Path(root).resolve() == self.dataset_root.resolve() else None
+            if own is not None and self._recording is not None:
                 raise RuntimeConflict(f"episode {self._recording['episode_index']} is being recorded; "
                                       "purge after it is saved or discarded")
-        report = self._with_writer(root, lambda w: w.purge_deleted())
+            if getattr(self, "_purging", False):
+                raise RuntimeConflict("a purge is already running")
+            self._purging = True  # start_recording refuses meanwhile; teleop goes on (lock released)
+        try:
+            if own is not None:
+                report = own.purge_deleted()
+            else:
+                with DatasetWriter(root) as writer:
+                    report = writer.purge_deleted()
+        finally:
+            with self._lock:
+                self._purging = False
         c = report.compaction
         if c is not None:
             sync_index(self._index, Path(root))

@@ -80,14 +80,16 @@ def _export_dest(params: ExportParams, ctx: JobContext) -> Path:
 
 
 def _check_export(params: ExportParams, ctx: JobContext) -> None:
-    resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id, params.episodes)
+    resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id, params.episodes,
+                   include_interrupted=True)  # an export copies what it is given; training filters
     dest = _export_dest(params, ctx)
     if params.output_name and dest.exists():
         raise ParamError(("output_name",), f"{dest} exists; an export is written to a new directory")
 
 
 def _export_command(params: ExportParams, ctx: JobContext) -> list[str]:
-    source = resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id, params.episodes)
+    source = resolve_source(ctx.index, ctx.data_dir, params.dataset, params.selection_id, params.episodes,
+                            include_interrupted=True)
     drop = _present(source.root, _tactile_video_keys()) if params.drop_tactile_video else []
     rule = {
         "job_id": ctx.job_id,
