@@ -219,7 +219,9 @@ def soak(kills: int, seed: int = 0, data: Path | None = None, check_lerobot: boo
     if not report.clean:
         state.failures.append("fsck after the soak: " + "; ".join(report.lines()))
     summary: dict[str, Any] = {
-        "kills": 2 * kills, "episodes_on_disk": total, "serve_saved": len(state.saved),
+        # Kills actually sent: a collect that finished before its random kill moment was not killed.
+        "kills": sum(1 for c in state.cycles if c.get("killed")), "cycles": 2 * kills,
+        "episodes_on_disk": total, "serve_saved": len(state.saved),
         "collect_saved": state.collect_saved, "wall_s": round(time.monotonic() - started, 1),
         "data": str(data),
     }
