@@ -305,6 +305,13 @@ class StationRuntime(RecordingMixin):
                 out = dict(cached, saving=saving, busy=True)
                 if saving is not None:
                     out["recording"] = None
+                rig = self._rig
+                if rig is not None and isinstance(cached.get("devices"), dict):
+                    # Faults are latched outside the lock (DeviceFaults is thread-safe): an unplug
+                    # must reach the console even while a tick holds the lock on a timing-out read.
+                    active = rig.station.faults.active()
+                    out["devices"] = {name: dict(entry, fault=active.get(name)) if name in DEVICE_NAMES
+                                      else entry for name, entry in cached["devices"].items()}
                 return out
             self._lock.acquire()
         try:

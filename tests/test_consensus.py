@@ -259,8 +259,9 @@ def test_migration_0003_adds_tables_and_keeps_labels(tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path / 'index.sqlite'}"
     engine = create_index_engine(url)
     assert upgrade(engine, "0002") == "0002"
-    with engine.begin() as conn:  # the later episodes.interrupted column (0004) the ORM writes
+    with engine.begin() as conn:  # the later columns the ORM reads and writes (0004, 0006)
         conn.execute(text("ALTER TABLE episodes ADD COLUMN interrupted BOOLEAN NOT NULL DEFAULT 0"))
+        conn.execute(text("ALTER TABLE datasets ADD COLUMN compaction_id VARCHAR(64)"))
     engine.dispose()
     # Label through the 0002 schema: the repository only touches tables that exist there.
     db = IndexDB(create_index_engine(url))
