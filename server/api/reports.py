@@ -8,6 +8,7 @@ relative links — written for the standalone file in the output folder — reso
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException
@@ -31,11 +32,11 @@ def _experiment_file(service: JobService, job_id: int, relative: str) -> FileRes
         if job["kind"] != "experiment":
             raise HTTPException(404, f"job {job_id} is a {job['kind']!r} job, not an experiment: "
                                      "it has no report")
+        if relative == REPORT and not (Path(job["run_dir"]) / OUT / REPORT).is_file():
+            raise HTTPException(404, f"experiment job {job_id} has not written its report yet "
+                                     "(it is written by the plan's last step)")
         found = service.file(job_id, f"{OUT}/{relative}")
     except JobRefused as exc:
-        if relative == REPORT and exc.status == 404 and "no file" in str(exc):
-            raise HTTPException(404, f"experiment job {job_id} has not written its report yet "
-                                     "(it is written by the plan's last step)") from None
         raise HTTPException(exc.status, str(exc)) from None
     headers = {"Cache-Control": "no-cache"} if relative == REPORT else None
     return FileResponse(found, headers=headers)
