@@ -82,16 +82,19 @@ $("sign-out").addEventListener("click", async () => {
 
 function kindChanged() {
   const kind = $("kind").value;
+  const exp = kind === "experiment";  // the plan names its own data, sizes and seeds
   for (const e of document.querySelectorAll(".train-only")) e.hidden = kind !== "train";
-  for (const e of document.querySelectorAll(".training")) e.hidden = kind === "export" || kind === "evaluate";
-  for (const e of document.querySelectorAll(".seeded")) e.hidden = kind === "export";
+  for (const e of document.querySelectorAll(".training")) e.hidden = kind === "export" || kind === "evaluate" || exp;
+  for (const e of document.querySelectorAll(".seeded")) e.hidden = kind === "export" || exp;
   for (const e of document.querySelectorAll(".eval-only")) e.hidden = kind !== "evaluate";
-  for (const e of document.querySelectorAll(".data")) e.hidden = kind === "evaluate";
+  for (const e of document.querySelectorAll(".exp-only")) e.hidden = !exp;
+  for (const e of document.querySelectorAll(".data")) e.hidden = kind === "evaluate" || exp;
 }
 $("kind").addEventListener("change", kindChanged);
 
 function launchParams() {
   const kind = $("kind").value, params = {};
+  if (kind === "experiment") return { plan: $("plan").value };
   if (kind === "evaluate") {
     const seed = $("seeds").value.split(",")[0].trim();
     return { checkpoint: $("checkpoint").value.trim(), trials: Number($("trials").value), condition: $("condition").value,
@@ -222,7 +225,9 @@ function showJob(job) {
   list.innerHTML = "";
   for (const a of job.artifacts) {
     const li = el("li");
-    if (a.run_path && !a.is_dir) {
+    if (job.kind === "experiment" && a.kind === "report") {  // served with its trial videos
+      const link = el("a", "report"); link.href = "/reports/" + job.id + "/"; li.append(link);
+    } else if (a.run_path && !a.is_dir) {
       const link = el("a", a.label); link.href = "/api/jobs/" + job.id + "/files/" + a.run_path; li.append(link);
     } else if (a.run_path && a.kind === "checkpoint") {
       const link = el("a", a.label); link.href = "/api/jobs/" + job.id + "/files/" + a.run_path + "/model.safetensors";
