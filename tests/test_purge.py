@@ -260,6 +260,7 @@ def test_delete_restore_and_purge_over_rest(tmp_path):
         assert listed[ids[1]]["status"] == "missing"
         assert listed[ids[1]]["dataset"].startswith("station (purged")
         assert c.post("/api/recording/start", json={"task": "after"}).json()["episode_index"] == 2
+        time.sleep(0.5)  # a stop before the first frame is refused (409): record some, as above
         assert c.post("/api/recording/stop").status_code == 200
         assert c.post(f"/api/episodes/{ids[1]}/delete").status_code == 409  # purged: not on disk
     reader = DatasetReader(root)
