@@ -89,6 +89,11 @@ class StationRuntime(RecordingMixin):
         self._mode = ControlMode.REFLEX
         self._armed_flag = False
         self._estopped = False
+        # The emergency stop never waits for ``_lock`` (a tick holds it across serial reads and a
+        # save); this small lock only orders the stop against arming, and is never held for I/O
+        # other than the follower's own stop command.
+        self._estop_lock = threading.Lock()
+        self._estops = 0
         self._scripted: ScriptedOperator | None = None
         self._scripted_record = False
         self._scripted_done_at: float | None = None
@@ -546,10 +551,15 @@ class StationRuntime(RecordingMixin):
                 )
             else:
                 check_leader_matches(rig.teleop, st.leader.read_state(), state)
+            estops_before = self._estops
             st.follower.enable()
-            rig.request_rearm()
-            self._armed = True
-            self._estopped = False
+            with self._estop_lock:
+                if self._estops != estops_before:  # a stop came in while arming: it wins
+                    st.follower.emergency_stop()
+                    raise RuntimeConflict("an emergency stop arrived while arming; the stop stays latched")
+                rig.request_rearm()
+                self._armed = True
+                self._estopped = False
 
     def disarm(self) -> None:
         with self._lock:
@@ -565,11 +575,27 @@ class StationRuntime(RecordingMixin):
             )
 
     def emergency_stop(self) -> None:
-        """Latched stop of all motion; always accepted. ``arm()`` resumes."""
-        with self._lock:
-            rig = self._rig_or_conflict()
-            if self._scripted is not None:
-                self._stop_scripted("emergency stop")
+        """Latched stop of all motion; always accepted, at once. ``arm()`` resumes.
+
+        It does not take the runtime lock: a teleop tick holds that across the devices' reads (a
+        timing-out serial read during an unplug) and a save, and a stop must not queue behind them.
+        A scripted run is stopped here if the lock is free, else by the next tick."""
+        rig = self._rig
+        if rig is None:  # none, or a scene reset is building the next one: stop that one
+            with self._lock:
+                self._latch_stop(self._rig_or_conflict())
+        else:
+            self._latch_stop(rig)
+        if self._lock.acquire(blocking=False):
+            try:
+                if self._scripted is not None:
+                    self._stop_scripted("emergency stop")
+            finally:
+                self._lock.release()
+
+    def _latch_stop(self, rig: _Rig) -> None:
+        with self._estop_lock:
+            self._estops += 1
             self._armed = False
             self._estopped = True
             rig.station.follower.emergency_stop()
@@ -738,6 +764,8 @@ class StationRuntime(RecordingMixin):
             if rig is None:
                 return
             st = rig.station
+            if self._estopped and self._scripted is not None:  # a stop that found the lock busy
+                self._stop_scripted("emergency stop")
             self._clock_samples.append((time.monotonic(), st.now_s))
             follower = st.follower
             try:
