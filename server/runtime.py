@@ -759,20 +759,33 @@ class StationRuntime(RecordingMixin):
             self._stop.wait(max(0.0, delay))
 
     def _teleop_tick(self) -> None:
-        with self._lock:
-            rig = self._rig
-            if rig is None:
+        rig = self._rig
+        if rig is None:
+            return
+        st = rig.station
+        # The devices are read outside the runtime lock: a CAN or serial read can block until its
+        # timeout (on every tick during an unplug), and requests must not queue behind it. Each
+        # driver serializes its own bus. A simulated leader is read under the lock, after the
+        # scripted operator has set it.
+        follower = st.follower
+        try:
+            state = follower.read_state()
+        except DeviceError as exc:
+            st.faults.report(follower.name, exc.reason)
+            return
+        leader = None
+        if not st.simulated("leader"):
+            try:
+                leader = st.leader.read_state()
+            except DeviceError as exc:  # serial unplug: latch the fault; the loop faults next tick
+                st.faults.report(st.leader.name, exc.reason)
                 return
-            st = rig.station
+        with self._lock:
+            if self._rig is not rig:  # the scene was rebuilt meanwhile: these readings are stale
+                return
             if self._estopped and self._scripted is not None:  # a stop that found the lock busy
                 self._stop_scripted("emergency stop")
             self._clock_samples.append((time.monotonic(), st.now_s))
-            follower = st.follower
-            try:
-                state = follower.read_state()
-            except DeviceError as exc:
-                st.faults.report(follower.name, exc.reason)
-                return
             record = rig.loop.latest()
             op = self._scripted
             if op is not None:
@@ -786,11 +799,12 @@ class StationRuntime(RecordingMixin):
                         self._scripted_done_at = st.now_s
                     elif st.now_s - self._scripted_done_at >= self.config.settle_after_s:
                         self._finish_scripted()
-            try:
-                leader = st.leader.read_state()
-            except DeviceError as exc:  # serial unplug: latch the fault; the loop faults next tick
-                st.faults.report(st.leader.name, exc.reason)
-                return
+            if leader is None:
+                try:
+                    leader = st.leader.read_state()
+                except DeviceError as exc:
+                    st.faults.report(st.leader.name, exc.reason)
+                    return
             target = rig.teleop.target(leader)
             if self._armed and state.enabled and not state.estopped and not rig.switch.deploying:
                 try:

@@ -194,3 +194,31 @@ def test_an_unplugged_leader_is_a_fault_that_stops_the_follower_from_moving(rig)
     servos.unplugged = False
     runtime.reconnect("leader")
     assert runtime.session_state()["devices"]["leader"]["fault"] is None
+
+
+def test_requests_do_not_queue_behind_a_blocked_leader_read(rig):
+    """The tick reads the real devices outside the runtime lock: while the leader's serial read
+    hangs, state-changing requests still go through."""
+    import threading
+
+    runtime, _firmware, _servos = rig
+    runtime.arm()
+    leader = runtime._rig.station.leader
+    original = leader.read_state
+    entered, release = threading.Event(), threading.Event()
+
+    def hanging_read():
+        entered.set()
+        release.wait(20.0)
+        return original()
+
+    leader.read_state = hanging_read
+    try:
+        assert entered.wait(5.0), "the tick never read the leader"
+        done = threading.Event()
+        threading.Thread(target=lambda: (runtime.disarm(), done.set()), daemon=True).start()
+        assert done.wait(10.0), "disarm waited for the tick's blocked leader read"
+        assert not release.is_set() and runtime.session_state()["armed"] is False
+    finally:
+        release.set()
+        leader.read_state = original
