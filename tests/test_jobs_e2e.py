@@ -177,6 +177,22 @@ def test_launch_a_short_training_job_and_watch_it_finish(page, live: Live) -> No
     page.screenshot(path=str(ARTIFACTS / "jobs-train.png"), full_page=True)
 
 
+def test_an_experiment_is_launched_by_its_plan_alone(page, live: Live) -> None:  # type: ignore[no-untyped-def]
+    page.select_option("#kind", "experiment")
+    assert page.locator("#plan").is_visible()
+    for hidden in ("#source", "#variant", "#seeds", "#steps"):  # the plan names data, sizes and seeds
+        assert not page.locator(hidden).is_visible(), hidden
+    page.select_option("#plan", "quick")
+    job_id = _launch(page)
+    row = _row(page, job_id)
+    assert "experiment" in row.inner_text()
+    page.wait_for_selector(f'#jobs-table tr[data-job-id="{job_id}"][data-state="running"]', timeout=60_000)
+    job = live.app.state.jobs.get(job_id)
+    assert job["kind"] == "experiment" and job["params"]["plan"] == "quick", job
+    row.locator('button[data-action="cancel"]').click()  # the quick chain itself is tested elsewhere
+    page.wait_for_selector(f'#jobs-table tr[data-job-id="{job_id}"][data-state="cancelled"]', timeout=60_000)
+
+
 def test_sign_out_returns_to_the_sign_in_page(page, live: Live) -> None:  # type: ignore[no-untyped-def]
     page.click("#sign-out")
     page.wait_for_url("**/login?next=%2Fjobs", timeout=60_000)
