@@ -240,6 +240,7 @@ class DeployService:
                 log.error("closing the policy failed: %s", exc)
         rt = self._rt
         summary: dict[str, Any] | None = None
+        saved = None
         with rt._lock:
             rig = rollout.rig
             st = rig.station
@@ -259,13 +260,15 @@ class DeployService:
                 and rt._recording["episode_index"] == rollout.episode_index
             ):
                 if save and rt._recording["frames"] > 0:
-                    try:
-                        summary = rt._save_locked()
-                    except Exception as exc:  # reported in the status, never a hang
-                        log.error("saving the rollout episode failed: %s", exc)
-                        rt._errors.append(f"saving the rollout episode failed: {exc}")
+                    saved = rt._begin_save_locked()  # waited for below, without the runtime lock
                 else:
                     rt._discard_locked()
+        if saved is not None:
+            try:
+                summary = saved.result()
+            except Exception as exc:  # reported in the status, never a hang
+                log.error("saving the rollout episode failed: %s", exc)
+                rt._errors.append(f"saving the rollout episode failed: {exc}")
         memory = rollout.controller.memory
         stats = rollout.thread.stats()
         self._last = {

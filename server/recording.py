@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +33,7 @@ class RecordingMixin:
     def start_recording(self, task: str, operator: str = "", extra: dict[str, Any] | None = None,
                         mode: str | None = None) -> int:
         """``mode``: the episode's collection mode when not the session's (a policy rollout)."""
+        self._join_save()  # before the lock: teleop goes on while the last episode is saved
         with self._lock:
             self._rig_or_conflict()
             self._refuse_if_estopped("start recording")
@@ -59,6 +62,7 @@ class RecordingMixin:
             station_config=to_mapping(self.config.station),
             extra=dict(extra),
         )
+        self._join_save()  # the writer holds one episode at a time: the last one's save finishes first
         index = self._writer.start_episode(task, meta)
         self._recording = {
             "episode_index": index,
@@ -89,7 +93,8 @@ class RecordingMixin:
             if self._recording["frames"] == 0:
                 self._discard_locked()
                 raise RuntimeConflict("the episode had no frames yet and was discarded")
-            return self._save_locked()
+            saved = self._begin_save_locked()
+        return saved.result()  # the HTTP caller waits for the save; the station does not
 
     def discard_recording(self) -> None:
         with self._lock:
@@ -106,6 +111,15 @@ class RecordingMixin:
         self._writer.discard_episode()
 
     def _save_locked(self) -> dict[str, Any]:
+        """Save the open episode and wait for it (shutdown; callers that cannot go on without it)."""
+        return self._begin_save_locked().result()
+
+    def _begin_save_locked(self) -> Future[dict[str, Any]]:
+        """Close the open episode and save it on its own thread; returns the summary's future.
+
+        The save (the encoders' last frames, the parquet, the commit; about a second) runs without
+        the runtime lock, so teleoperation, arming and the stop go on meanwhile. The next recording
+        start, a delete or purge, and shutdown wait for it (``_join_save``)."""
         rec = self._recording
         assert rec is not None
         if self._pending_frame is not None:
@@ -127,41 +141,60 @@ class RecordingMixin:
             from storage.steplogs import episode_log_name
 
             step_log = episode_log_name(rec["episode_index"])
+        clock = "wall" if rig is not None and rig.station.realtime else "simulated"
+        self._join_save()  # one save at a time (a start already waited; this is for safety)
         self._saving = {"episode_index": rec["episode_index"], "since_wall_s": self._wall()}
+        future: Future[dict[str, Any]] = Future()
+        thread = threading.Thread(target=self._save_worker, name=f"save-episode-{rec['episode_index']}",
+                                  args=(rec, suggested, log_src, step_log, clock, future), daemon=True)
+        self._save_thread = thread
+        thread.start()
+        return future
+
+    def _join_save(self, timeout_s: float | None = None) -> None:
+        thread = getattr(self, "_save_thread", None)
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout_s)
+
+    def _save_worker(self, rec: dict[str, Any], suggested: dict[str, Any], log_src: Path | None,
+                     step_log: str | None, clock: str, future: Future[dict[str, Any]]) -> None:
+        # Touches no state the runtime lock guards except by single assignments the status reads.
         try:
             report = self._writer.save_episode(
                 extra_metadata=None if step_log is None else {"step_log": step_log})
-        finally:
-            self._saving = None
-        if log_src is not None and step_log is not None:
-            try:
-                from storage.steplogs import copy_complete_rows
+            if log_src is not None and step_log is not None:
+                try:
+                    from storage.steplogs import copy_complete_rows
 
-                copy_complete_rows(log_src, self.dataset_root / step_log)
-            except OSError as exc:  # the episode is saved; only its timing log is missing
-                self._errors.append(f"step log of episode {rec['episode_index']} not kept: {exc}")
-        clock = "wall" if rig is not None and rig.station.realtime else "simulated"
-        summary = {
-            "episode_index": rec["episode_index"],
-            "task": rec["task"],
-            "mode": rec["mode"],
-            "frames": report.length,
-            "duration_s": report.duration_s,
-            "duration_clock": f"dataset time: frames / {self.config.teleop_hz} fps ({clock} clock)",
-            "wall_duration_s": self._wall() - rec["started_wall_s"],
-            "dropped_frames": report.refused_frames,
-            "camera_frames_skipped": report.dropped_camera_frames,
-            "skipped_frames": rec["skipped"],
-            **suggested,
-        }
-        try:
-            self._index_episode(rec, summary)
-        except Exception as exc:  # the episode is durable on disk; `reindex` can repair the index
-            self._errors.append(f"indexing episode {rec['episode_index']} failed: {exc}")
-            log.error("indexing episode %s failed: %s", rec["episode_index"], exc)
-        self._episodes_saved += 1
-        self._last_episode = summary
-        return summary
+                    copy_complete_rows(log_src, self.dataset_root / step_log)
+                except OSError as exc:  # the episode is saved; only its timing log is missing
+                    self._errors.append(f"step log of episode {rec['episode_index']} not kept: {exc}")
+            summary = {
+                "episode_index": rec["episode_index"],
+                "task": rec["task"],
+                "mode": rec["mode"],
+                "frames": report.length,
+                "duration_s": report.duration_s,
+                "duration_clock": f"dataset time: frames / {self.config.teleop_hz} fps ({clock} clock)",
+                "wall_duration_s": self._wall() - rec["started_wall_s"],
+                "dropped_frames": report.refused_frames,
+                "camera_frames_skipped": report.dropped_camera_frames,
+                "skipped_frames": rec["skipped"],
+                **suggested,
+            }
+            try:
+                self._index_episode(rec, summary)
+            except Exception as exc:  # the episode is durable on disk; `reindex` can repair the index
+                self._errors.append(f"indexing episode {rec['episode_index']} failed: {exc}")
+                log.error("indexing episode %s failed: %s", rec["episode_index"], exc)
+            self._episodes_saved += 1
+            self._last_episode = summary
+        except BaseException as exc:
+            self._saving = None
+            future.set_exception(exc)
+        else:
+            self._saving = None
+            future.set_result(summary)
 
     def _index_episode(self, rec: dict[str, Any], summary: dict[str, Any]) -> None:
         from storage.episode_recorder import index_saved_episode
@@ -227,6 +260,7 @@ class RecordingMixin:
         root = Path(root)
         with self._lock:
             if self._writer is not None and root.resolve() == self.dataset_root.resolve():
+                self._join_save()
                 return action(self._writer)
         with DatasetWriter(root) as writer:
             return action(writer)
@@ -269,6 +303,7 @@ class RecordingMixin:
                                       "purge after it is saved or discarded")
             if getattr(self, "_purging", False):
                 raise RuntimeConflict("a purge is already running")
+            self._join_save()
             self._purging = True  # start_recording refuses meanwhile; teleop goes on (lock released)
         try:
             if own is not None:

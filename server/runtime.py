@@ -117,6 +117,7 @@ class StationRuntime(RecordingMixin):
         self._clock_samples: deque[tuple[float, float]] = deque(maxlen=240)
         """(wall monotonic s, simulated s) per teleop tick, for the simulator's real-time factor."""
         self._saving: dict[str, Any] | None = None
+        self._save_thread: threading.Thread | None = None  # the episode being saved (recording.py)
         self._last_session: dict[str, Any] | None = None
 
     # --- lifecycle ----------------------------------------------------------------------------------
@@ -175,6 +176,7 @@ class StationRuntime(RecordingMixin):
                     log.error("could not finish the open episode at shutdown: %s", exc)
             self._scripted = None
             rig, self._rig = self._rig, None
+        self._join_save()  # a scripted episode's save may still be running
         if rig is not None:
             self._release_and_close(rig)
         if self._writer is not None:
@@ -824,8 +826,11 @@ class StationRuntime(RecordingMixin):
             "outcome": None if outcome is None else outcome.label.value,
         }
         if self._scripted_record and self._recording is not None:
-            try:
-                self._save_locked()
-            except Exception as exc:
-                self._errors.append(f"saving the scripted episode failed: {exc}")
+            saved = self._begin_save_locked()  # on its own thread: this tick goes on
+
+            def report(done: Any) -> None:
+                if done.exception() is not None:
+                    self._errors.append(f"saving the scripted episode failed: {done.exception()}")
+
+            saved.add_done_callback(report)
         self._scripted_record = False

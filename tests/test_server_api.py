@@ -206,7 +206,9 @@ def test_scripted_reflex_episode_is_saved_and_listed(client: TestClient) -> None
     res = client.post("/api/sim/scripted", json={"record": True, "task": "pick and place"})
     assert res.status_code == 200 and res.json()["session"]["scripted"] is not None
     assert client.post("/api/sim/scripted", json={"record": True}).status_code == 409
-    status = wait_for(lambda: (s := client.get("/api/status").json())["scripted"] is None and s, 90.0, 0.5)
+    # The save runs on its own thread after the run ends: done when nothing is being saved either.
+    status = wait_for(lambda: (s := client.get("/api/status").json())["scripted"] is None
+                      and s["saving"] is None and s, 90.0, 0.5)
     assert status["last_scripted"]["finished"] is True
     episodes = client.get("/api/episodes").json()
     assert episodes["count"] == before + 1

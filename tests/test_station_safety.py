@@ -234,3 +234,54 @@ def test_status_and_telemetry_show_saving_while_an_episode_is_written(client: Te
         assert _status(client)["saving"] is None
     finally:
         writer.save_episode = original
+
+
+def test_teleoperation_and_requests_go_on_while_an_episode_is_saved(client: TestClient) -> None:
+    """The save runs on its own thread: the teleop thread keeps ticking and arm/disarm answer at
+    once; a new recording waits for the save and gets the next episode."""
+    import threading
+
+    rt = client.app.state.runtime
+    writer = rt._writer
+    original = writer.save_episode
+    entered, release = threading.Event(), threading.Event()
+
+    def held_save(**kwargs):
+        entered.set()
+        release.wait(20.0)
+        return original(**kwargs)
+
+    writer.save_episode = held_save
+    try:
+        assert client.post("/api/recording/start", json={"task": "held save"}).status_code == 200
+        deadline = time.monotonic() + 10
+        while _status(client)["recording"]["frames"] < 3:
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        index = _status(client)["recording"]["episode_index"]
+        result: dict = {}
+        stopper = threading.Thread(target=lambda: result.update(client.post("/api/recording/stop").json()))
+        stopper.start()
+        assert entered.wait(10.0)
+        ticks_at = rt._clock_samples[-1][0]
+        assert client.post("/api/session/arm").status_code == 200
+        assert client.post("/api/session/disarm").status_code == 200
+        time.sleep(0.5)
+        assert rt._clock_samples[-1][0] > ticks_at + 0.2, "the teleop thread stopped during the save"
+        assert not release.is_set() and _status(client)["saving"]["episode_index"] == index
+        starter: dict = {}
+        start = threading.Thread(target=lambda: starter.update(
+            res=client.post("/api/recording/start", json={"task": "after the save"})))
+        start.start()
+        time.sleep(0.3)
+        assert start.is_alive()  # waits for the writer's one episode to be saved
+        release.set()
+        stopper.join(20)
+        start.join(20)
+        assert result["episode"]["episode_index"] == index
+        assert starter["res"].status_code == 200, starter["res"].text
+        assert _status(client)["recording"]["episode_index"] == index + 1
+        client.post("/api/recording/discard")
+    finally:
+        release.set()
+        writer.save_episode = original
