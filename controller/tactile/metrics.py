@@ -75,6 +75,7 @@ import numpy as np
 
 from controller.config_loader import validate_tree
 from controller.tactile.config import DisPreset, FlowMethod, LucasKanadeParams, TactileConfig
+from controller.tactile.lattice import ContactLattice
 from controller.types import Frame, SideMetrics
 
 if TYPE_CHECKING:
@@ -85,6 +86,7 @@ FN_SCALE = 100.0
 
 _MIN_FLOW_SIDE_PX = 32  # DIS needs a few patches per side and at least two pyramid levels
 _HIGHPASS_GAIN = 4.0
+_KEEP_CACHE_SIZE = 4096
 
 _DIS_PRESETS = {
     DisPreset.ULTRAFAST: cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -144,6 +146,7 @@ class TactileProcessor:
         self._min_pixels = max(1, math.ceil(config.min_contact_area * self._pixels))
         size = config.morph_kernel_px
         self._kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (size, size)) if size > 1 else None
+        self._lattice = ContactLattice.build(self._baseline, size)
         self._flow_method = FlowMethod(config.flow)
         self._dis = None
         if self._flow_method in (FlowMethod.DIS, FlowMethod.LK):  # LK falls back to DIS (see docstring)
@@ -152,6 +155,7 @@ class TactileProcessor:
                 self._dis.setFinestScale(config.dis_finest_scale)
         lk: LucasKanadeParams = config.lucas_kanade
         self._lk = lk
+        self._keep: dict[int, list[int]] = {}  # grid points kept per point count (_grid_points)
         self._lk_criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, lk.iterations, lk.epsilon_px)
         self.slip_threshold_px = max(config.slip_min_change_px,
                                      config.slip_noise_factor * calibration.noise.shear_change_px.p99)
@@ -203,7 +207,7 @@ class TactileProcessor:
         cx_px, cy_px = region.centroid_px
         cop_x = (cx_px + 0.5) * 2.0 / width - 1.0
         cop_y = (cy_px + 0.5) * 2.0 / height - 1.0
-        shear_x, shear_y = self._shear(image, region.mask, region.box)
+        shear_x, shear_y = self._shear(image, region.mask, region.box, region.pixels)
         if self._prev_shear is None:
             change = 0.0
         else:
@@ -229,12 +233,52 @@ class TactileProcessor:
         cv2.add(blue, green, dst=scratch.diff)
         return cv2.add(scratch.diff, red, dst=scratch.diff)
 
+    def _difference_in(self, image: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """``_difference`` on ``[y0:y1, x0:x1]`` only, into the same place of the full-frame scratch
+        buffer (which it returns; the rest of it is stale)."""
+        scratch = self._scratch
+        absdiff = cv2.absdiff(image[y0:y1, x0:x1], self._baseline[y0:y1, x0:x1],
+                              dst=scratch.absdiff[y0:y1, x0:x1])
+        blue, green, red = cv2.split(absdiff, [c[y0:y1, x0:x1] for c in scratch.channels])
+        out = scratch.diff[y0:y1, x0:x1]
+        cv2.add(blue, green, dst=out)
+        cv2.add(out, red, dst=out)
+        return scratch.diff
+
     def _region(self, image: np.ndarray) -> ContactRegion | None:
         """``contact_region`` with the mask a view of the scratch buffers (valid until the next frame).
 
         Every intermediate image goes to a buffer allocated once: a fresh image per call costs page
         faults that, on a 320x240 frame, take about as long as the arithmetic.
         """
+        if self._lattice is None:
+            return self._region_full_frame(image)
+        window = self._lattice.search_window(image, self._threshold)
+        if window is None:  # no sample above the threshold: the opened mask is empty
+            return None
+        # |d| and the raw mask on the lattice's window only (it holds the whole opened mask), the raw
+        # mask framed by a ring of zeros as wide as the kernel's reach (clipped at the image edge),
+        # so the opening of the framed window equals the full-frame opening (controller.tactile.lattice).
+        gx0, gy0, gx1, gy1 = window
+        scratch = self._scratch
+        diff = self._difference_in(image, gx0, gy0, gx1, gy1)
+        height, width = self._shape[:2]
+        reach = self._kernel.shape[0] // 2  # type: ignore[union-attr]  # a lattice implies a kernel
+        rx0, ry0 = max(0, gx0 - reach), max(0, gy0 - reach)
+        rx1, ry1 = min(width, gx1 + reach), min(height, gy1 + reach)
+        raw = scratch.raw
+        raw[ry0:gy0, rx0:rx1] = 0
+        raw[gy1:ry1, rx0:rx1] = 0
+        raw[gy0:gy1, rx0:gx0] = 0
+        raw[gy0:gy1, gx1:rx1] = 0
+        inner = cv2.threshold(diff[gy0:gy1, gx0:gx1], self._threshold, 255, cv2.THRESH_BINARY,
+                              dst=raw[gy0:gy1, gx0:gx1])[1]
+        if cv2.countNonZero(inner) < self._min_pixels:  # the opened mask is no larger
+            return None
+        return self._opened_region(diff, raw, rx0, ry0, rx1, ry1)
+
+    def _region_full_frame(self, image: np.ndarray) -> ContactRegion | None:
+        """``_region`` without a lattice: |d| and the raw mask over the whole frame."""
         scratch = self._scratch
         diff = self._difference(image)
         _, raw = cv2.threshold(diff, self._threshold, 255, cv2.THRESH_BINARY, dst=scratch.raw)
@@ -244,26 +288,34 @@ class TactileProcessor:
         if cv2.countNonZero(raw) < self._min_pixels:
             return None
         x, y, w, h = cv2.boundingRect(raw)
-        if self._kernel is not None:
-            height, width = self._shape[:2]
-            reach = self._kernel.shape[0] // 2
-            rx0, ry0 = max(0, x - reach), max(0, y - reach)
-            rx1, ry1 = min(width, x + w + reach), min(height, y + h + reach)
-            opened = cv2.morphologyEx(raw[ry0:ry1, rx0:rx1], cv2.MORPH_OPEN, self._kernel,
-                                      dst=scratch.opened[:ry1 - ry0, :rx1 - rx0])
-            pixels = cv2.countNonZero(opened)
-            if pixels < self._min_pixels:
-                return None
-            bx, by, w, h = cv2.boundingRect(opened)
-            x, y = rx0 + bx, ry0 + by
-            sub_mask = opened[by:by + h, bx:bx + w]
-        else:
-            pixels = cv2.countNonZero(raw)
+        if self._kernel is None:
             sub_mask = raw[y:y + h, x:x + w]
+            return self._weighted_region(diff, sub_mask, x, y, cv2.countNonZero(raw))
+        height, width = self._shape[:2]
+        reach = self._kernel.shape[0] // 2
+        rx0, ry0 = max(0, x - reach), max(0, y - reach)
+        rx1, ry1 = min(width, x + w + reach), min(height, y + h + reach)
+        return self._opened_region(diff, raw, rx0, ry0, rx1, ry1)
+
+    def _opened_region(self, diff: np.ndarray, raw: np.ndarray, rx0: int, ry0: int, rx1: int,
+                       ry1: int) -> ContactRegion | None:
+        """The region of the opening of ``raw[ry0:ry1, rx0:rx1]`` (which must equal the full-frame
+        opening there and hold all of it), weighted by ``diff`` (valid wherever the opening is set)."""
+        opened = cv2.morphologyEx(raw[ry0:ry1, rx0:rx1], cv2.MORPH_OPEN, self._kernel,
+                                  dst=self._scratch.opened[:ry1 - ry0, :rx1 - rx0])
+        pixels = cv2.countNonZero(opened)
+        if pixels < self._min_pixels:
+            return None
+        bx, by, w, h = cv2.boundingRect(opened)
+        return self._weighted_region(diff, opened[by:by + h, bx:bx + w], rx0 + bx, ry0 + by, pixels)
+
+    def _weighted_region(self, diff: np.ndarray, sub_mask: np.ndarray, x: int, y: int,
+                         pixels: int) -> ContactRegion:
+        h, w = sub_mask.shape
         sub_diff = diff[y:y + h, x:x + w]
-        weighted = scratch.weighted[:h, :w]
-        weighted[...] = 0  # bitwise_and leaves the pixels outside the mask untouched
-        moments = cv2.moments(cv2.bitwise_and(sub_diff, sub_diff, dst=weighted, mask=sub_mask))
+        # The mask is 0 or 255, so |d| AND mask is |d| inside and 0 outside.
+        weighted = cv2.bitwise_and(sub_diff, sub_mask, dst=self._scratch.weighted[:h, :w])
+        moments = cv2.moments(weighted)
         m00 = moments["m00"]
         centroid = (x + moments["m10"] / m00, y + moments["m01"] / m00)
         return ContactRegion(sub_mask, (x, y, w, h), pixels, m00, centroid)
@@ -280,9 +332,10 @@ class TactileProcessor:
         x, y, w, h = box
         return self._shear(image, mask[y:y + h, x:x + w], box)
 
-    def _shear(self, image: np.ndarray, box_mask: np.ndarray,
-               box: tuple[int, int, int, int]) -> tuple[float, float]:
-        """``shear_in`` with the mask given on its bounding ``box`` only (it is 0 outside)."""
+    def _shear(self, image: np.ndarray, box_mask: np.ndarray, box: tuple[int, int, int, int],
+               inside: int | None = None) -> tuple[float, float]:
+        """``shear_in`` with the mask given on its bounding ``box`` only (it is 0 outside); ``inside``
+        is its pixel count where the caller knows it."""
         height, width = self._shape[:2]
         if self.config.flow_roi:
             x0, y0, x1, y1 = self._flow_window(box, width, height)
@@ -301,7 +354,7 @@ class TactileProcessor:
         current = padded[y0 - py0:y1 - py0, x0 - px0:x1 - px0]
         previous = self._baseline_flow[y0:y1, x0:x1]
         if self._flow_method is FlowMethod.LK:
-            tracked = self._tracked_shear(previous, current, box_mask, box, x0, y0)
+            tracked = self._tracked_shear(previous, current, box_mask, box, x0, y0, inside)
             if tracked is not None:
                 return tracked
         flow = self._flow(previous, current)
@@ -311,12 +364,13 @@ class TactileProcessor:
         return float(mean_x), float(mean_y)
 
     def _tracked_shear(self, previous: np.ndarray, current: np.ndarray, box_mask: np.ndarray,
-                       box: tuple[int, int, int, int], window_x: int,
-                       window_y: int) -> tuple[float, float] | None:
+                       box: tuple[int, int, int, int], window_x: int, window_y: int,
+                       inside: int | None = None) -> tuple[float, float] | None:
         """Mean LK displacement of grid points inside ``box_mask`` (the mask on ``box``), on the
         flow window ``previous``/``current`` whose origin in the image is ``window_x, window_y``;
         None when no point could be tracked."""
-        points = self._grid_points(box_mask, box[0], box[1], box[0] - window_x, box[1] - window_y)
+        points = self._grid_points(box_mask, box[0], box[1], box[0] - window_x, box[1] - window_y,
+                                   inside)
         if points is None:
             return None
         lk = self._lk
@@ -339,28 +393,36 @@ class TactileProcessor:
         return math.fsum(dx for dx, _ in inliers) / count, math.fsum(dy for _, dy in inliers) / count
 
     def _grid_points(self, mask: np.ndarray, x0: int, y0: int, shift_x: int = 0,
-                     shift_y: int = 0) -> np.ndarray | None:
+                     shift_y: int = 0, inside: int | None = None) -> np.ndarray | None:
         """Nx1x2 float32 coordinates of the image-fixed grid points inside ``mask`` (whose origin in
-        the image is ``x0, y0``), in the mask's coordinates plus ``shift_x, shift_y``."""
+        the image is ``x0, y0``), in the mask's coordinates plus ``shift_x, shift_y``; ``inside`` is
+        the mask's pixel count when the caller has it."""
         lk = self._lk
-        inside = cv2.countNonZero(mask)
+        if inside is None:
+            inside = cv2.countNonZero(mask)
         if inside == 0:
             return None
         step = max(lk.grid_px, math.ceil(math.sqrt(inside / lk.max_points)))
         # Grid fixed to the image (points at step/2 + k*step), so consecutive frames track the same
         # gel points whatever the window.
         off_x, off_y = (step // 2 - x0) % step, (step // 2 - y0) % step
-        rows, cols = np.nonzero(mask[off_y::step, off_x::step])
-        count = rows.size
+        # A grid of at most a few hundred cells: plain Python beats numpy's per-call overhead; the
+        # points come in row-major order, as np.nonzero gives them.
+        base_x, base_y = off_x + shift_x, off_y + shift_y
+        coords = [(col * step + base_x, row * step + base_y)
+                  for row, cells in enumerate(mask[off_y::step, off_x::step].tolist())
+                  for col, cell in enumerate(cells) if cell]
+        count = len(coords)
         if count == 0:
             return None
         if count > lk.max_points:
-            keep = np.linspace(0, count - 1, lk.max_points).round().astype(np.intp)
-            rows, cols = rows[keep], cols[keep]
-        points = np.empty((rows.size, 1, 2), dtype=np.float32)
-        points[:, 0, 0] = cols * step + (off_x + shift_x)
-        points[:, 0, 1] = rows * step + (off_y + shift_y)
-        return points
+            keep = self._keep.get(count)
+            if keep is None:  # the same few dozen counts recur frame after frame
+                keep = np.linspace(0, count - 1, lk.max_points).round().astype(np.intp).tolist()
+                if len(self._keep) < _KEEP_CACHE_SIZE:
+                    self._keep[count] = keep
+            coords = [coords[i] for i in keep]
+        return np.array(coords, dtype=np.float32).reshape(-1, 1, 2)
 
     def _flow_input(self, gray: np.ndarray, scratch: _Scratch | None = None) -> np.ndarray:
         """High-pass ``gray`` (texture only, amplified x4 around 128) unless disabled.
