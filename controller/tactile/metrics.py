@@ -54,9 +54,13 @@ Pipeline (each step OpenCV, on uint8 images):
 
 Cost (#19, results unchanged bit for bit on bench_tactile's sequences): every intermediate image is
 written into buffers the processor allocates once (a fresh image per call costs page faults that
-take about as long as the arithmetic on a 320x240 frame); the opening runs only on the raw mask's
-bounding box (the opened mask lies inside it); LK reads the window views without copies and its
-few dozen point displacements are reduced in plain Python (numpy's per-call overhead dominated).
+take about as long as the arithmetic on a 320x240 frame); LK reads the window views without copies and
+its few dozen point displacements (and the grid points) are handled in plain Python (numpy's per-call
+overhead dominated). Steps 1-2 run on a window only: every k-th row of the frame (a strided view), its
+runs of at least k pixels above the threshold, grown by 2 (k // 2) rows, bound every k x k square the opening
+keeps (``controller.tactile.lattice`` proves it), so |d|, the threshold and the opening are computed on
+that window, framed by zeros, with the full-frame result (tested on frames built to trip it). Without an
+opening (``morph_kernel_px = 1``) they run on the full frame and the opening on the raw mask's box.
 
 ``TactileProcessor`` keeps the previous shear and its scratch buffers, so it is not thread-safe: use
 one per sensor/thread.
@@ -234,16 +238,16 @@ class TactileProcessor:
         return cv2.add(scratch.diff, red, dst=scratch.diff)
 
     def _difference_in(self, image: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
-        """``_difference`` on ``[y0:y1, x0:x1]`` only, into the same place of the full-frame scratch
-        buffer (which it returns; the rest of it is stale)."""
+        """``_difference`` of ``[y0:y1, x0:x1]`` only (packed in the scratch buffers, valid until the
+        next frame)."""
         scratch = self._scratch
+        h, w = y1 - y0, x1 - x0
         absdiff = cv2.absdiff(image[y0:y1, x0:x1], self._baseline[y0:y1, x0:x1],
-                              dst=scratch.absdiff[y0:y1, x0:x1])
-        blue, green, red = cv2.split(absdiff, [c[y0:y1, x0:x1] for c in scratch.channels])
-        out = scratch.diff[y0:y1, x0:x1]
+                              dst=_packed(scratch.absdiff, h, w))
+        blue, green, red = cv2.split(absdiff, [_packed(c, h, w) for c in scratch.channels])
+        out = _packed(scratch.diff, h, w)
         cv2.add(blue, green, dst=out)
-        cv2.add(out, red, dst=out)
-        return scratch.diff
+        return cv2.add(out, red, dst=out)
 
     def _region(self, image: np.ndarray) -> ContactRegion | None:
         """``contact_region`` with the mask a view of the scratch buffers (valid until the next frame).
@@ -259,23 +263,25 @@ class TactileProcessor:
         # |d| and the raw mask on the lattice's window only (it holds the whole opened mask), the raw
         # mask framed by a ring of zeros as wide as the kernel's reach (clipped at the image edge),
         # so the opening of the framed window equals the full-frame opening (controller.tactile.lattice).
+        # The window's intermediates are packed (contiguous) at the start of the scratch buffers:
+        # under load the step is bound by cache misses, and a packed window touches fewer lines.
         gx0, gy0, gx1, gy1 = window
-        scratch = self._scratch
-        diff = self._difference_in(image, gx0, gy0, gx1, gy1)
+        diff = self._difference_in(image, gx0, gy0, gx1, gy1)  # window coordinates
         height, width = self._shape[:2]
         reach = self._kernel.shape[0] // 2  # type: ignore[union-attr]  # a lattice implies a kernel
         rx0, ry0 = max(0, gx0 - reach), max(0, gy0 - reach)
         rx1, ry1 = min(width, gx1 + reach), min(height, gy1 + reach)
-        raw = scratch.raw
-        raw[ry0:gy0, rx0:rx1] = 0
-        raw[gy1:ry1, rx0:rx1] = 0
-        raw[gy0:gy1, rx0:gx0] = 0
-        raw[gy0:gy1, gx1:rx1] = 0
-        inner = cv2.threshold(diff[gy0:gy1, gx0:gx1], self._threshold, 255, cv2.THRESH_BINARY,
-                              dst=raw[gy0:gy1, gx0:gx1])[1]
+        raw = _packed(self._scratch.raw, ry1 - ry0, rx1 - rx0)
+        top, left, bottom, right = gy0 - ry0, gx0 - rx0, gy1 - ry0, gx1 - rx0
+        raw[:top] = 0
+        raw[bottom:] = 0
+        raw[top:bottom, :left] = 0
+        raw[top:bottom, right:] = 0
+        inner = cv2.threshold(diff, self._threshold, 255, cv2.THRESH_BINARY,
+                              dst=raw[top:bottom, left:right])[1]
         if cv2.countNonZero(inner) < self._min_pixels:  # the opened mask is no larger
             return None
-        return self._opened_region(diff, raw, rx0, ry0, rx1, ry1)
+        return self._opened_region(diff, gx0, gy0, raw, rx0, ry0)
 
     def _region_full_frame(self, image: np.ndarray) -> ContactRegion | None:
         """``_region`` without a lattice: |d| and the raw mask over the whole frame."""
@@ -290,31 +296,35 @@ class TactileProcessor:
         x, y, w, h = cv2.boundingRect(raw)
         if self._kernel is None:
             sub_mask = raw[y:y + h, x:x + w]
-            return self._weighted_region(diff, sub_mask, x, y, cv2.countNonZero(raw))
+            return self._weighted_region(diff[y:, x:], sub_mask, x, y, cv2.countNonZero(raw))
         height, width = self._shape[:2]
         reach = self._kernel.shape[0] // 2
         rx0, ry0 = max(0, x - reach), max(0, y - reach)
         rx1, ry1 = min(width, x + w + reach), min(height, y + h + reach)
-        return self._opened_region(diff, raw, rx0, ry0, rx1, ry1)
+        return self._opened_region(diff, 0, 0, raw[ry0:ry1, rx0:rx1], rx0, ry0)
 
-    def _opened_region(self, diff: np.ndarray, raw: np.ndarray, rx0: int, ry0: int, rx1: int,
-                       ry1: int) -> ContactRegion | None:
-        """The region of the opening of ``raw[ry0:ry1, rx0:rx1]`` (which must equal the full-frame
-        opening there and hold all of it), weighted by ``diff`` (valid wherever the opening is set)."""
-        opened = cv2.morphologyEx(raw[ry0:ry1, rx0:rx1], cv2.MORPH_OPEN, self._kernel,
-                                  dst=self._scratch.opened[:ry1 - ry0, :rx1 - rx0])
+    def _opened_region(self, diff: np.ndarray, diff_x: int, diff_y: int, raw: np.ndarray, raw_x: int,
+                       raw_y: int) -> ContactRegion | None:
+        """The region of the opening of ``raw`` (whose origin in the image is ``raw_x, raw_y``; its
+        opening must equal the full-frame opening there and hold all of it), weighted by ``diff``
+        (origin ``diff_x, diff_y``; valid wherever the opening is set)."""
+        opened = cv2.morphologyEx(raw, cv2.MORPH_OPEN, self._kernel,
+                                  dst=_packed(self._scratch.opened, *raw.shape))
         pixels = cv2.countNonZero(opened)
         if pixels < self._min_pixels:
             return None
         bx, by, w, h = cv2.boundingRect(opened)
-        return self._weighted_region(diff, opened[by:by + h, bx:bx + w], rx0 + bx, ry0 + by, pixels)
+        return self._weighted_region(diff[raw_y + by - diff_y:, raw_x + bx - diff_x:],
+                                     opened[by:by + h, bx:bx + w], raw_x + bx, raw_y + by, pixels)
 
     def _weighted_region(self, diff: np.ndarray, sub_mask: np.ndarray, x: int, y: int,
                          pixels: int) -> ContactRegion:
+        """The region of ``sub_mask`` (its box's origin in the image is ``x, y``) weighted by
+        ``diff``, whose origin is that of the box."""
         h, w = sub_mask.shape
-        sub_diff = diff[y:y + h, x:x + w]
+        sub_diff = diff[:h, :w]
         # The mask is 0 or 255, so |d| AND mask is |d| inside and 0 outside.
-        weighted = cv2.bitwise_and(sub_diff, sub_mask, dst=self._scratch.weighted[:h, :w])
+        weighted = cv2.bitwise_and(sub_diff, sub_mask, dst=_packed(self._scratch.weighted, h, w))
         moments = cv2.moments(weighted)
         m00 = moments["m00"]
         centroid = (x + moments["m10"] / m00, y + moments["m01"] / m00)
@@ -349,7 +359,7 @@ class TactileProcessor:
         px1, py1 = min(width, x1 + pad), min(height, y1 + pad)
         scratch = self._scratch
         gray = cv2.cvtColor(image[py0:py1, px0:px1], cv2.COLOR_BGR2GRAY,
-                            dst=scratch.gray[:py1 - py0, :px1 - px0])
+                            dst=_packed(scratch.gray, py1 - py0, px1 - px0))
         padded = self._flow_input(gray, scratch)
         current = padded[y0 - py0:y1 - py0, x0 - px0:x1 - px0]
         previous = self._baseline_flow[y0:y1, x0:x1]
@@ -438,7 +448,7 @@ class TactileProcessor:
         height, width = gray.shape
         blurred = out = None
         if scratch is not None:
-            blurred, out = scratch.blurred[:height, :width], scratch.flow[:height, :width]
+            blurred, out = _packed(scratch.blurred, height, width), _packed(scratch.flow, height, width)
         # Gaussian, reflect-101 border as before
         blurred = cv2.sepFilter2D(gray, -1, kernel, kernel, dst=blurred)
         return cv2.addWeighted(gray, _HIGHPASS_GAIN, blurred, -_HIGHPASS_GAIN, 128.0, dst=out)
@@ -483,6 +493,12 @@ class _Scratch:
 
         return cls(np.zeros((height, width, 3), dtype=np.uint8), (plane(), plane(), plane()), plane(),
                    plane(), plane(), plane(), plane(), plane(), plane())
+
+
+def _packed(buffer: np.ndarray, height: int, width: int) -> np.ndarray:
+    """A contiguous ``height x width`` (x channels) view of the start of the contiguous ``buffer``."""
+    return buffer.reshape(-1)[:height * width * (buffer.size // (buffer.shape[0] * buffer.shape[1]))] \
+        .reshape((height, width, *buffer.shape[2:]))
 
 
 def _median(values: list[float]) -> float:
