@@ -129,3 +129,37 @@ def test_speckle_alone_is_no_contact_and_the_window_skips_it() -> None:
     assert window is not None
     x0, y0, x1, y1 = window
     assert 150 - 2 <= x0 <= 150 and 200 <= x1 <= 200 + 2 and 100 - 4 <= y0 <= 100 and 140 <= y1 <= 140 + 4
+
+
+def test_grid_points_equal_the_numpy_formulation() -> None:
+    """The grid points (plain Python since #19, kept-point indices cached per count) are those of the
+    numpy formulation: image-fixed grid inside the mask, row-major, evenly thinned to max_points."""
+    rng = np.random.default_rng(9)
+    baseline = rng.integers(60, 180, size=(240, 320, 3), dtype=np.uint8)
+    processor = TactileProcessor(_calibration(baseline), TactileConfig())
+    lk = processor._lk
+    for _ in range(40):
+        h, w = int(rng.integers(1, 200)), int(rng.integers(1, 300))
+        mask = np.zeros((h, w), dtype=np.uint8)
+        cv2.ellipse(mask, (int(rng.integers(0, w)), int(rng.integers(0, h))),
+                    (int(rng.integers(1, w + 1)), int(rng.integers(1, h + 1))), 0.0, 0.0, 360.0, 255, -1)
+        x0, y0, sx, sy = (int(v) for v in rng.integers(0, 40, 4))
+        inside = cv2.countNonZero(mask)
+        got = processor._grid_points(mask, x0, y0, sx, sy, inside)
+        if inside == 0:
+            assert got is None
+            continue
+        step = max(lk.grid_px, int(np.ceil(np.sqrt(inside / lk.max_points))))
+        off_x, off_y = (step // 2 - x0) % step, (step // 2 - y0) % step
+        rows, cols = np.nonzero(mask[off_y::step, off_x::step])
+        if rows.size == 0:
+            assert got is None
+            continue
+        if rows.size > lk.max_points:
+            keep = np.linspace(0, rows.size - 1, lk.max_points).round().astype(np.intp)
+            rows, cols = rows[keep], cols[keep]
+        expected = np.stack([cols * step + off_x + sx, rows * step + off_y + sy], axis=1)
+        assert got is not None and got.dtype == np.float32 and got.shape == (rows.size, 1, 2)
+        assert np.array_equal(got.reshape(-1, 2), expected.astype(np.float32))
+        again = processor._grid_points(mask, x0, y0, sx, sy)  # counted here, cached thinning
+        assert again is not None and np.array_equal(again, got)

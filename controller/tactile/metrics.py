@@ -54,13 +54,15 @@ Pipeline (each step OpenCV, on uint8 images):
 
 Cost (#19, results unchanged bit for bit on bench_tactile's sequences): every intermediate image is
 written into buffers the processor allocates once (a fresh image per call costs page faults that
-take about as long as the arithmetic on a 320x240 frame); LK reads the window views without copies and
-its few dozen point displacements (and the grid points) are handled in plain Python (numpy's per-call
-overhead dominated). Steps 1-2 run on a window only: every k-th row of the frame (a strided view), its
-runs of at least k pixels above the threshold, grown by 2 (k // 2) rows, bound every k x k square the opening
-keeps (``controller.tactile.lattice`` proves it), so |d|, the threshold and the opening are computed on
-that window, framed by zeros, with the full-frame result (tested on frames built to trip it). Without an
-opening (``morph_kernel_px = 1``) they run on the full frame and the opening on the raw mask's box.
+take about as long as the arithmetic on a 320x240 frame); LK reads the window views without copies
+and its few dozen point displacements (and the grid points) are handled in plain Python (numpy's
+per-call overhead dominated). Steps 1-2 run on a window only: the runs of at least k pixels above the
+threshold in every k-th row of the frame (a strided view), grown by 2 (k // 2) rows, bound every
+k x k square the opening keeps (``controller.tactile.lattice`` proves it), so |d|, the threshold and
+the opening are computed on that window, framed by zeros, with the full-frame result (tested on frames
+built to trip it). Without an opening (``morph_kernel_px = 1``) they run on the full frame and the
+opening on the raw mask's box. The window's intermediates are packed contiguously at the start of the
+scratch buffers: on a loaded machine the step is bound by cache misses more than by arithmetic.
 
 ``TactileProcessor`` keeps the previous shear and its scratch buffers, so it is not thread-safe: use
 one per sensor/thread.
