@@ -45,6 +45,17 @@ measured 2026-12-17 18:10-18:20 under very heavy load (load average ~30 on 2 cor
 Farneback 7.10-7.50 / 6.88-7.37 (3.9-4.8x / 5.2-6.3x); 640x480 deployed 2.77 / 2.29, Farneback
 23.8 / 23.9 (8.6x / 10.4x). Wall-clock sequential medians 1.18-1.54 ms (320x240) and 2.37 ms
 (640x480); wall-clock Farneback ratios (9-24x) were inflated by the load and are not a result.
+After the row-sampled contact window and the packed window buffers (controller.tactile.lattice; every
+SideMetrics of these sequences unchanged bit for bit, the reflex acceptance figures of
+acceptance_sim.py --episodes 20 identical), measured 2026-12-17 21:00-21:40 under load (the paper's
+experiment running beside; machine reference 112-420 ms), four runs, process CPU ms per step,
+sequential: 320x240 deployed 1.13-1.58, Farneback 6.86-8.15 (4.9-6.1x: the 8x target is NOT met);
+640x480 deployed 2.23-2.81, Farneback 22.7-26.8 (9.6-10.1x). Wall-clock sequential medians 1.17-1.60
+ms (320x240) and 2.30-3.04 ms (640x480). In an interleaved A/B with the previous code in one process
+(same frames), 7-14 % less CPU per step at 320x240 and 20-21 % at 640x480. Bound on what is left: with
+the contact region computed for free (timed: the shear part alone), Farneback would be 7.2-9.7x, so a
+cheaper (e.g. reduced-scale) contact region cannot meet 8x on its own; the LK flow and the high-pass
+(about half of the step) would have to get cheaper too, which changes shear. Not done.
 
     python benchmarks/bench_tactile.py --seconds 3 --cv-threads 1 [--json out.json]
 """
