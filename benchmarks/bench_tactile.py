@@ -48,7 +48,8 @@ Farneback 7.10-7.50 / 6.88-7.37 (3.9-4.8x / 5.2-6.3x); 640x480 deployed 2.77 / 2
 After the row-sampled contact window and the packed window buffers (controller.tactile.lattice; every
 SideMetrics of these sequences unchanged bit for bit, the reflex acceptance figures of
 acceptance_sim.py --episodes 20 identical), measured 2026-12-17 21:00-21:40 under load (the paper's
-experiment running beside; machine reference 112-420 ms), four runs, process CPU ms per step,
+experiment running beside; machine reference 112-420 ms), four runs (the first two before the
+packing), process CPU ms per step,
 sequential: 320x240 deployed 1.13-1.58, Farneback 6.86-8.15 (4.9-6.1x: the 8x target is NOT met);
 640x480 deployed 2.23-2.81, Farneback 22.7-26.8 (9.6-10.1x). Wall-clock sequential medians 1.17-1.60
 ms (320x240) and 2.30-3.04 ms (640x480). In an interleaved A/B with the previous code in one process
