@@ -7,10 +7,14 @@ worker process with its own ``StationHardware`` built from the same station conf
 exactly the frames this process would (a renderer is a pure function of the config, the cup, the
 payload and the frame's ``seq``; tested) — and takes jobs as the world exposes each frame. The
 worker draws straight into a ring of shared-memory slots per stream; reading a frame waits for its
-job and copies it out of the slot, so frames handed on never alias a slot that is reused.
+job and hands out a read-only view of the slot, *leased*: the slot is not drawn into again while
+that view, or any view of it, is alive (a weak reference tells). A reader that holds many frames
+(more than ``SLOTS_PER_STREAM - MIN_RING``) gets copies instead, so the ring never runs short.
 
-Only small things cross the pipe: the job (a world snapshot or contact state, ~0.5 kB pickled) and
-the reply (its id). The live station does not use this (its encoders render on demand).
+Only small things cross the pipe: the jobs (a world snapshot or contact state flattened to a tuple,
+``encode_payload``), sent in one message per ``flush`` (the station flushes after each
+``advance_to``), and one reply per message (the last job's id). The live station does not use this
+(its encoders render on demand).
 
     with RenderProcess(station_config) as renderer:
         runner = EpisodeRunner(config, hardware=hardware, renderer=renderer)
@@ -19,23 +23,32 @@ the reply (its id). The live station does not use this (its encoders render on d
 from __future__ import annotations
 
 import contextlib
+import mmap
 import multiprocessing as mp
+import operator
 import threading
 import time
 import traceback
+import weakref
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
 from typing import Any
 
 import numpy as np
 
-from controller.sim.cup import cup_by_name
+from controller.sim.contact import FingerContact
+from controller.sim.cup import CupGeometry, cup_by_name
+from controller.sim.tactile_render import ContactState
+from controller.sim.world import CupMode, DisturbanceState, WorldSnapshot
 from controller.station_config import StationConfig
 
-SLOTS_PER_STREAM = 16
-"""Frames of one stream in flight or waiting to be read; more than a stream's pending exposures."""
+SLOTS_PER_STREAM = 32
+"""Shared-memory frames of one stream: in flight, waiting to be read, or leased to a reader."""
+MIN_RING = 16
+"""Slots never leased: a frame's slot is drawn into again no sooner than ``MIN_RING - 1`` later
+frames of its stream (more than a stream's pending exposures; a read after that raises)."""
 
 
 class RenderProcessError(RuntimeError):
@@ -58,6 +71,56 @@ def stream_shapes(config: StationConfig) -> dict[str, tuple[int, int, int]]:
         "tactile_left": (sim.tactile_left.renderer.height, sim.tactile_left.renderer.width, 3),
         "tactile_right": (sim.tactile_right.renderer.height, sim.tactile_right.renderer.width, 3),
     }
+
+
+# --- job encoding: the payloads flattened to tuples of plain values (pickling nested dataclasses
+# costs several times more, at ~120 jobs per simulated second) -------------------------------------
+
+_SNAPSHOT_FIELDS = tuple(f.name for f in fields(WorldSnapshot))
+_snapshot_values = operator.attrgetter(*_SNAPSHOT_FIELDS)
+_contact_values = operator.attrgetter(*(f.name for f in fields(FingerContact)))
+_state_values = operator.attrgetter(*(f.name for f in fields(ContactState)))
+_geometry_values = operator.attrgetter(*(f.name for f in fields(CupGeometry)))
+_I_MODE = _SNAPSHOT_FIELDS.index("cup_mode")
+_I_LEFT = _SNAPSHOT_FIELDS.index("left")
+_I_RIGHT = _SNAPSHOT_FIELDS.index("right")
+_I_PUSH = _SNAPSHOT_FIELDS.index("disturbance")
+_I_GEOMETRY = _SNAPSHOT_FIELDS.index("cup_geometry")
+_SNAPSHOT, _STATE, _OTHER = 0, 1, 2
+
+
+def encode_payload(payload: Any) -> tuple[int, Any]:
+    """A render job's payload as plain tuples (``decode_payload`` inverts it exactly); any other
+    object is passed as it is (pickled)."""
+    kind = type(payload)
+    if kind is WorldSnapshot:
+        values = list(_snapshot_values(payload))
+        values[_I_MODE] = payload.cup_mode.value
+        values[_I_LEFT] = _contact_values(payload.left)
+        values[_I_RIGHT] = _contact_values(payload.right)
+        push = payload.disturbance
+        values[_I_PUSH] = None if push is None else (push.force_n, push.point_m)
+        values[_I_GEOMETRY] = _geometry_values(payload.cup_geometry)
+        return _SNAPSHOT, tuple(values)
+    if kind is ContactState:
+        return _STATE, _state_values(payload)
+    return _OTHER, payload
+
+
+def decode_payload(encoded: tuple[int, Any]) -> Any:
+    kind, values = encoded
+    if kind == _SNAPSHOT:
+        values = list(values)
+        values[_I_MODE] = CupMode(values[_I_MODE])
+        values[_I_LEFT] = FingerContact(*values[_I_LEFT])
+        values[_I_RIGHT] = FingerContact(*values[_I_RIGHT])
+        push = values[_I_PUSH]
+        values[_I_PUSH] = None if push is None else DisturbanceState(*push)
+        values[_I_GEOMETRY] = CupGeometry(*values[_I_GEOMETRY])
+        return WorldSnapshot(*values)
+    if kind == _STATE:
+        return ContactState(*values)
+    return values
 
 
 SPIN_S = 0.002
@@ -88,33 +151,41 @@ def _worker_main(config: StationConfig, rings: list[_Ring], conn: Connection) ->
         for r in rings
     }
     renderers: dict[tuple[str, str], Callable[..., np.ndarray]] = {}
+
+    def run(job: tuple[Any, ...]) -> str | None:
+        _, stream, cup_name, payload, seq, slot = job
+        try:
+            if stream is None:  # prepare: build the renderers of cup_name now, before its frames come
+                cup = cup_by_name(cup_name)
+                for name in slots:
+                    renderers[(name, cup_name)] = hardware.stream_renderer(name, cup)
+                    if name in ("front_camera", "wrist_camera"):
+                        hardware.scene("front" if name == "front_camera" else "wrist", cup)
+                return None
+            key = (stream, cup_name)
+            render = renderers.get(key)
+            if render is None:
+                render = renderers[key] = hardware.stream_renderer(stream, cup_by_name(cup_name))
+            render(decode_payload(payload), seq, slots[stream][slot])
+            return None
+        except Exception:
+            return traceback.format_exc()
+
     try:
         while True:
             _wait_hot(conn, SPIN_S, None)
-            job = conn.recv()
-            if job is None:
+            jobs = conn.recv()
+            if jobs is None:
                 break
-            job_id, stream, cup_name, payload, seq, slot = job
-            if stream is None:  # prepare: build the renderers of cup_name now, before its frames come
-                try:
-                    cup = cup_by_name(cup_name)
-                    for name in slots:
-                        renderers[(name, cup_name)] = hardware.stream_renderer(name, cup)
-                        if name in ("front_camera", "wrist_camera"):
-                            hardware.scene("front" if name == "front_camera" else "wrist", cup)
-                    conn.send((job_id, None))
-                except Exception:
-                    conn.send((job_id, traceback.format_exc()))
+            if jobs == "cpu":
+                conn.send(time.process_time())
                 continue
-            try:
-                key = (stream, cup_name)
-                render = renderers.get(key)
-                if render is None:
-                    render = renderers[key] = hardware.stream_renderer(stream, cup_by_name(cup_name))
-                render(payload, seq, slots[stream][slot])
-                conn.send((job_id, None))
-            except Exception:
-                conn.send((job_id, traceback.format_exc()))
+            errors = []
+            for job in jobs:
+                error = run(job)
+                if error is not None:
+                    errors.append((job[0], error))
+            conn.send((jobs[-1][0], errors))  # one reply per message: its last job is drawn
     except (EOFError, KeyboardInterrupt):
         pass
     finally:
@@ -124,7 +195,8 @@ def _worker_main(config: StationConfig, rings: list[_Ring], conn: Connection) ->
 
 
 class _Worker:
-    """One render process and its pipe; answers come back in job order."""
+    """One render process and its pipe; jobs are queued and sent by ``flush``, answers come back
+    in job order."""
 
     def __init__(self, config: StationConfig, rings: list[_Ring], index: int, start_timeout_s: float) -> None:
         ctx = mp.get_context("spawn")  # never fork a process that may hold threads and locks
@@ -138,29 +210,51 @@ class _Worker:
         self.answered = 0
         self.errors: dict[int, str] = {}
         self.start_timeout_s = start_timeout_s
+        self._outbox: list[tuple[Any, ...]] = []
 
-    def send(self, job: tuple[Any, ...] | None) -> int:
+    def send(self, job: tuple[Any, ...]) -> int:
+        """Queue ``job``; it goes to the worker with the next ``flush``."""
         job_id = self.next_job
         self.next_job += 1
-        try:
-            self.conn.send(None if job is None else (job_id, *job))
-        except (OSError, ValueError) as exc:
-            raise self.gone(exc) from exc
+        self._outbox.append((job_id, *job))
         return job_id
 
+    def flush(self) -> None:
+        if self._outbox:
+            jobs, self._outbox = self._outbox, []
+            self._post(jobs)
+
+    def _post(self, message: Any) -> None:
+        try:
+            self.conn.send(message)
+        except (OSError, ValueError) as exc:
+            raise self.gone(exc) from exc
+
+    def _answer(self, timeout_s: float) -> Any:
+        if not _wait_hot(self.conn, SPIN_S, timeout_s):
+            raise self.gone(TimeoutError(f"no answer within {timeout_s:g} s"))
+        try:
+            return self.conn.recv()
+        except (EOFError, OSError) as exc:
+            raise self.gone(exc) from exc
+
     def wait(self, job_id: int) -> None:
+        if self.done_upto >= job_id:
+            return
+        if job_id >= self.next_job - len(self._outbox):
+            self.flush()  # that job is still queued here
         while self.done_upto < job_id:
-            timeout = self.start_timeout_s if self.answered == 0 else 30.0
-            if not _wait_hot(self.conn, SPIN_S, timeout):
-                raise self.gone(TimeoutError(f"no answer within {timeout:g} s"))
-            try:
-                done, error = self.conn.recv()
-            except (EOFError, OSError) as exc:
-                raise self.gone(exc) from exc
+            done, errors = self._answer(self.start_timeout_s if self.answered == 0 else 30.0)
+            self.answered += done - self.done_upto
             self.done_upto = done
-            self.answered += 1
-            if error is not None:
-                self.errors[done] = error
+            for failed, error in errors:
+                self.errors[failed] = error
+
+    def cpu_s(self) -> float:
+        """The worker's CPU time so far (s), once every queued job is drawn."""
+        self.wait(self.next_job - 1)
+        self._post("cpu")
+        return float(self._answer(30.0))
 
     def gone(self, exc: BaseException) -> RenderProcessError:
         return RenderProcessError(f"the render process is not answering ({type(exc).__name__}: {exc}; "
@@ -168,7 +262,7 @@ class _Worker:
 
     def close(self, timeout_s: float) -> None:
         with contextlib.suppress(OSError, ValueError, RenderProcessError):  # already gone
-            self.send(None)
+            self._post(None)
         self.process.join(timeout_s)
         if self.process.is_alive():
             self.process.kill()
@@ -202,6 +296,10 @@ class RenderProcess:
             raise ValueError(f"a stream is in two render groups: {groups!r}")
         self._blocks: dict[str, SharedMemory] = {}
         self._slots: dict[str, np.ndarray] = {}
+        self._readable: dict[str, mmap.mmap] = {}
+        """A second, read-only mapping of each ring: leased frames are views of it, so they outlive
+        ``close`` (the mapping goes with the last of them) and cannot be written to."""
+        self._shapes = shapes
         self._workers: list[_Worker] = []
         self._worker_of: dict[str, _Worker] = {}
         try:
@@ -210,6 +308,9 @@ class RenderProcess:
                 block = SharedMemory(create=True, size=SLOTS_PER_STREAM * int(np.prod(shape)))
                 self._blocks[name] = block
                 self._slots[name] = np.ndarray((SLOTS_PER_STREAM, *shape), dtype=np.uint8, buffer=block.buf)
+                fd = getattr(block, "_fd", -1)  # POSIX shared memory; elsewhere frames are copied
+                if isinstance(fd, int) and fd >= 0:
+                    self._readable[name] = mmap.mmap(fd, block.size, prot=mmap.PROT_READ)
             for index, group in enumerate(groups):
                 rings = [_Ring(n, shapes[n], self._blocks[n].name) for n in group]
                 worker = _Worker(config, rings, index, start_timeout_s)
@@ -221,6 +322,11 @@ class RenderProcess:
         self._lock = threading.Lock()
         self._slot_job = {name: [-1] * SLOTS_PER_STREAM for name in self.streams}
         self._next_slot = dict.fromkeys(self.streams, 0)
+        self._leases: dict[str, list[weakref.ref[np.ndarray] | None]] = {
+            name: [None] * SLOTS_PER_STREAM for name in self.streams
+        }
+        self.copied = 0
+        """Frames handed out as copies (their reader held too many leased frames)."""
         self._closed = False
 
     def prepare(self, cup_name: str) -> None:
@@ -230,23 +336,43 @@ class RenderProcess:
         with self._lock:
             for worker in self._workers:
                 worker.send((None, cup_name, None, -1, -1))
+                worker.flush()
 
     @property
     def rendered(self) -> int:
         """Frames the workers have answered for so far."""
         return sum(w.answered for w in self._workers)
 
+    def flush(self) -> None:
+        """Send the queued jobs (the station calls this after each ``advance_to``; waiting for a
+        frame flushes too)."""
+        with self._lock:
+            if not self._closed:
+                for worker in self._workers:
+                    worker.flush()
+
+    def worker_cpu_s(self) -> float:
+        """CPU time (s) the render processes have used so far, once their queued frames are drawn."""
+        with self._lock:
+            return sum(worker.cpu_s() for worker in self._workers)
+
+    def _leased(self, stream: str, slot: int) -> bool:
+        lease = self._leases[stream][slot]
+        return lease is not None and lease() is not None
+
     def submit(self, stream: str, cup_name: str, payload: Any, seq: int) -> Callable[[], np.ndarray]:
-        """Queue frame ``seq`` of ``stream``; returns ``result()``, which waits for it and returns
-        a private, read-only copy."""
+        """Queue frame ``seq`` of ``stream``; returns ``result()``, which waits for it and returns it
+        read-only (a view of its slot, leased, or a copy; either is the reader's to keep)."""
         with self._lock:
             if self._closed:
                 raise RenderProcessError("the render process is closed")
             worker = self._worker_of[stream]
             slot = self._next_slot[stream]
+            while self._leased(stream, slot):  # at most SLOTS_PER_STREAM - MIN_RING are
+                slot = (slot + 1) % SLOTS_PER_STREAM
             self._next_slot[stream] = (slot + 1) % SLOTS_PER_STREAM
             worker.wait(self._slot_job[stream][slot])  # that slot's previous frame is drawn
-            job_id = worker.send((stream, cup_name, payload, seq, slot))
+            job_id = worker.send((stream, cup_name, encode_payload(payload), seq, slot))
             self._slot_job[stream][slot] = job_id
         image: list[np.ndarray] = []
 
@@ -261,12 +387,27 @@ class RenderProcess:
                         raise RenderProcessError(f"rendering {stream} frame {seq} failed:\n{error}")
                     if self._slot_job[stream][slot] != job_id:
                         raise RenderProcessError(f"{stream} frame {seq} was read after its slot was reused")
-                    copy = self._slots[stream][slot].copy()
-                copy.flags.writeable = False
-                image.append(copy)
+                    image.append(self._hand_out(stream, slot))
             return image[0]
 
         return result
+
+    def _hand_out(self, stream: str, slot: int) -> np.ndarray:
+        """Slot ``slot``'s frame for a reader: a fresh array over the read-only mapping (numpy makes
+        every view of it refer to it, so its weak reference lives as long as any view), or a copy
+        when this stream has ``SLOTS_PER_STREAM - MIN_RING`` leases out already."""
+        readable = self._readable.get(stream)
+        leases = self._leases[stream]
+        live = sum(1 for lease in leases if lease is not None and lease() is not None)
+        if readable is None or live >= SLOTS_PER_STREAM - MIN_RING:
+            copy = self._slots[stream][slot].copy()
+            copy.flags.writeable = False
+            self.copied += 1
+            return copy
+        shape = self._shapes[stream]
+        frame = np.ndarray(shape, dtype=np.uint8, buffer=readable, offset=slot * int(np.prod(shape)))
+        leases[slot] = weakref.ref(frame)
+        return frame
 
     def close(self, timeout_s: float = 10.0) -> None:
         lock = getattr(self, "_lock", None)
@@ -277,6 +418,7 @@ class RenderProcess:
         for worker in self._workers:
             worker.close(timeout_s)
         self._slots.clear()
+        self._readable.clear()  # not closed: frames still leased keep their mapping until they go
         for block in self._blocks.values():
             block.close()
             block.unlink()

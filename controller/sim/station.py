@@ -113,6 +113,7 @@ class SimStation:
         self.tactile_right = tactile("tactile_right", False, sim.tactile_right)
         self.streams = (self.front_camera, self.wrist_camera, self.tactile_left, self.tactile_right)
         self._step_hooks: list[Callable[[], None]] = []
+        self._renderer: RenderProcess | None = None
         for stream in self.streams:
             stream.expose(self.world.t_s)
 
@@ -140,6 +141,7 @@ class SimStation:
         cup_name = self.scenario.cup.name
         if renderer is not None:
             streams = tuple(n for n in streams if n in renderer.streams)
+        self._renderer = renderer
         for name in streams:
             stream: FrameStream = getattr(self, name)
             if renderer is None:
@@ -178,6 +180,8 @@ class SimStation:
                     next_exposure = min(stream.next_capture_s for stream in streams)
                 for hook in hooks:
                     hook()
+            if self._renderer is not None:
+                self._renderer.flush()  # the exposures just taken go to the render process at once
 
 
 class RealtimeDriver:
