@@ -14,10 +14,15 @@ from controller.sim.episode import EpisodeConfig, EpisodeRunner, FrameRecord
 from controller.sim.render_process import (
     ALL_STREAMS,
     CAMERAS_ONLY,
+    MIN_RING,
+    SLOTS_PER_STREAM,
     RenderProcess,
     RenderProcessError,
+    decode_payload,
+    encode_payload,
 )
 from controller.sim.station import STREAMS, SimStation, StationHardware
+from controller.sim.tactile_render import ContactState
 from controller.station_config import StationConfig
 from controller.types import ControlMode
 
@@ -136,3 +141,53 @@ def test_render_process_arguments_are_checked(hardware: StationHardware, all_str
     other = type(other)(sim=type(other.sim)(seed=99))
     with pytest.raises(ValueError, match="different station config"):
         SimStation(other).render_ahead(all_streams)
+
+
+def test_jobs_are_encoded_without_loss() -> None:
+    station = SimStation(seed=3)
+    station.connect_all()
+    station.follower.enable()
+    station.follower.command_gripper(30.0, 1.0)
+    station.advance_to(0.3)
+    snapshot = station.world.snapshot()
+    assert decode_payload(encode_payload(snapshot)) == snapshot
+    state = ContactState(0.31, 0.1, -0.2, 0.3, 0.35, 0.05, 0.4, -0.1)
+    assert decode_payload(encode_payload(state)) == state
+    assert decode_payload(encode_payload("anything else")) == "anything else"
+
+
+def _tactile_frame(renderer: RenderProcess, seq: int) -> np.ndarray:
+    state = ContactState(0.2 + 0.001 * seq, 0.0, 0.0, 0.25, 0.36)
+    return renderer.submit("tactile_left", "plastic_cup", state, seq)()
+
+
+def test_a_frame_held_by_its_reader_is_never_drawn_over(all_streams: RenderProcess) -> None:
+    # Frames are views of their slot, leased while any view of them lives; a reader that holds
+    # more than the leasable slots gets copies, so the ring never runs short.
+    held = []
+    copied0 = all_streams.copied
+    for seq in range(2 * SLOTS_PER_STREAM):
+        frame = _tactile_frame(all_streams, seq)
+        assert not frame.flags.writeable
+        if seq == 0:
+            with pytest.raises(ValueError):
+                frame.flags.writeable = True  # a read-only mapping: nobody writes a slot through it
+        held.append((frame, frame.copy()))
+    assert all_streams.copied - copied0 >= 2 * SLOTS_PER_STREAM - (SLOTS_PER_STREAM - MIN_RING)
+    part = held[0][0][100:120]  # a part of a leased frame keeps its slot leased too
+    expected = held[0][1][100:120]
+    for frame, copy in held:
+        assert np.array_equal(frame, copy)
+    held.clear()
+    copied1 = all_streams.copied
+    for seq in range(2 * SLOTS_PER_STREAM, 4 * SLOTS_PER_STREAM):
+        _tactile_frame(all_streams, seq)  # read and dropped at once: views again, no copies
+    assert all_streams.copied == copied1
+    assert np.array_equal(part, expected)
+
+
+def test_frames_outlive_their_render_process() -> None:
+    with RenderProcess(StationConfig(), (("tactile_left",),)) as renderer:
+        frame = _tactile_frame(renderer, 5)
+        copy = frame.copy()
+    assert np.array_equal(frame, copy)

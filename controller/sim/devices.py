@@ -322,16 +322,19 @@ class FrameStream(_Connectable):
         return [self._frame(e) for e in ready]
 
 
-def contact_state(contact: FingerContact, pad: PadConfig, mirror: bool) -> ContactState:
+def contact_state(
+    contact: FingerContact, pad: PadConfig, mirror: bool, gain: float | None = None
+) -> ContactState:
     """Renderer input for one pad. Image x runs across the pad (mirrored for the right pad, which
-    faces the other way), image y along the finger towards its tip; both in normalized units."""
+    faces the other way), image y along the finger towards its tip; both in normalized units.
+    ``gain``: the gel's response today, multiplying the force (None: nominal)."""
     if not contact.in_contact:
         return ContactState.no_contact()
     sign = -1.0 if mirror else 1.0
     half_w, half_h = 0.5 * pad.width_m, 0.5 * pad.height_m
     px_per_m = 1.0 / pad.metres_per_px
     return ContactState(
-        normal_force_n=contact.normal_force_n,
+        normal_force_n=contact.normal_force_n if gain is None else contact.normal_force_n * gain,
         cx=max(-1.5, min(1.5, sign * contact.center_x_m / half_w)),
         cy=max(-1.5, min(1.5, contact.center_z_m / half_h)),
         rx=contact.semi_width_m / half_w,

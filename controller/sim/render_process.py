@@ -44,7 +44,7 @@ from controller.sim.tactile_render import ContactState
 from controller.sim.world import CupMode, DisturbanceState, WorldSnapshot
 from controller.station_config import StationConfig
 
-SLOTS_PER_STREAM = 32
+SLOTS_PER_STREAM = 40
 """Shared-memory frames of one stream: in flight, waiting to be read, or leased to a reader."""
 MIN_RING = 16
 """Slots never leased: a frame's slot is drawn into again no sooner than ``MIN_RING - 1`` later
@@ -138,7 +138,7 @@ def _wait_hot(conn: Connection, spin_s: float, timeout_s: float | None) -> bool:
     return True
 
 
-def _worker_main(config: StationConfig, rings: list[_Ring], conn: Connection) -> None:
+def _worker_main(config: StationConfig, rings: list[_Ring], conn: Connection, spin_s: float) -> None:
     import cv2
 
     from controller.sim.hardware import StationHardware
@@ -173,7 +173,7 @@ def _worker_main(config: StationConfig, rings: list[_Ring], conn: Connection) ->
 
     try:
         while True:
-            _wait_hot(conn, SPIN_S, None)
+            _wait_hot(conn, spin_s, None)
             jobs = conn.recv()
             if jobs is None:
                 break
@@ -189,7 +189,7 @@ def _worker_main(config: StationConfig, rings: list[_Ring], conn: Connection) ->
     except (EOFError, KeyboardInterrupt):
         pass
     finally:
-        del slots
+        slots.clear()  # drop the views before the blocks close
         for block in blocks.values():
             block.close()
 
@@ -198,10 +198,12 @@ class _Worker:
     """One render process and its pipe; jobs are queued and sent by ``flush``, answers come back
     in job order."""
 
-    def __init__(self, config: StationConfig, rings: list[_Ring], index: int, start_timeout_s: float) -> None:
+    def __init__(self, config: StationConfig, rings: list[_Ring], index: int, start_timeout_s: float,
+                 spin_s: float) -> None:
         ctx = mp.get_context("spawn")  # never fork a process that may hold threads and locks
+        self.spin_s = spin_s
         self.conn, child = ctx.Pipe(duplex=True)
-        self.process = ctx.Process(target=_worker_main, args=(config, rings, child), daemon=True,
+        self.process = ctx.Process(target=_worker_main, args=(config, rings, child, spin_s), daemon=True,
                                    name=f"sim-render-{index}")
         self.process.start()
         child.close()
@@ -231,7 +233,7 @@ class _Worker:
             raise self.gone(exc) from exc
 
     def _answer(self, timeout_s: float) -> Any:
-        if not _wait_hot(self.conn, SPIN_S, timeout_s):
+        if not _wait_hot(self.conn, self.spin_s, timeout_s):
             raise self.gone(TimeoutError(f"no answer within {timeout_s:g} s"))
         try:
             return self.conn.recv()
@@ -281,11 +283,12 @@ class RenderProcess:
     """Worker processes rendering this station config's streams into shared memory.
 
     ``groups``: which streams each worker renders (one process per group; a stream in no group is
-    rendered where it is read).
+    rendered where it is read). ``spin_s``: how long both sides busy-poll before they block
+    (``SPIN_S``; 0 blocks at once, so that each side's CPU time is its own work alone).
     """
 
     def __init__(self, config: StationConfig, groups: tuple[tuple[str, ...], ...] = ALL_STREAMS,
-                 start_timeout_s: float = 60.0) -> None:
+                 start_timeout_s: float = 60.0, spin_s: float = SPIN_S) -> None:
         self.config = config
         shapes = stream_shapes(config)
         unknown = sorted({n for g in groups for n in g} - set(shapes))
@@ -300,6 +303,7 @@ class RenderProcess:
         """A second, read-only mapping of each ring: leased frames are views of it, so they outlive
         ``close`` (the mapping goes with the last of them) and cannot be written to."""
         self._shapes = shapes
+        self._frame_bytes = {name: int(np.prod(shape)) for name, shape in shapes.items()}
         self._workers: list[_Worker] = []
         self._worker_of: dict[str, _Worker] = {}
         try:
@@ -313,7 +317,7 @@ class RenderProcess:
                     self._readable[name] = mmap.mmap(fd, block.size, prot=mmap.PROT_READ)
             for index, group in enumerate(groups):
                 rings = [_Ring(n, shapes[n], self._blocks[n].name) for n in group]
-                worker = _Worker(config, rings, index, start_timeout_s)
+                worker = _Worker(config, rings, index, start_timeout_s, spin_s)
                 self._workers.append(worker)
                 self._worker_of.update(dict.fromkeys(group, worker))
         except BaseException:
@@ -325,6 +329,9 @@ class RenderProcess:
         self._leases: dict[str, list[weakref.ref[np.ndarray] | None]] = {
             name: [None] * SLOTS_PER_STREAM for name in self.streams
         }
+        self._leased_slots: dict[str, set[int]] = {name: set() for name in self.streams}
+        """Slots whose frame is still alive somewhere (each lease's weak-reference callback removes
+        its slot: ``set.discard`` is atomic, whichever thread drops the last view)."""
         self.copied = 0
         """Frames handed out as copies (their reader held too many leased frames)."""
         self._closed = False
@@ -357,8 +364,7 @@ class RenderProcess:
             return sum(worker.cpu_s() for worker in self._workers)
 
     def _leased(self, stream: str, slot: int) -> bool:
-        lease = self._leases[stream][slot]
-        return lease is not None and lease() is not None
+        return slot in self._leased_slots[stream]
 
     def submit(self, stream: str, cup_name: str, payload: Any, seq: int) -> Callable[[], np.ndarray]:
         """Queue frame ``seq`` of ``stream``; returns ``result()``, which waits for it and returns it
@@ -397,16 +403,17 @@ class RenderProcess:
         every view of it refer to it, so its weak reference lives as long as any view), or a copy
         when this stream has ``SLOTS_PER_STREAM - MIN_RING`` leases out already."""
         readable = self._readable.get(stream)
-        leases = self._leases[stream]
-        live = sum(1 for lease in leases if lease is not None and lease() is not None)
-        if readable is None or live >= SLOTS_PER_STREAM - MIN_RING:
+        leased = self._leased_slots[stream]
+        if readable is None or len(leased) >= SLOTS_PER_STREAM - MIN_RING:
             copy = self._slots[stream][slot].copy()
             copy.flags.writeable = False
             self.copied += 1
             return copy
-        shape = self._shapes[stream]
-        frame = np.ndarray(shape, dtype=np.uint8, buffer=readable, offset=slot * int(np.prod(shape)))
-        leases[slot] = weakref.ref(frame)
+        frame = np.ndarray(self._shapes[stream], dtype=np.uint8, buffer=readable,
+                           offset=slot * self._frame_bytes[stream])
+        leased.add(slot)
+        # Kept, so that the callback runs; it holds the set, not this object.
+        self._leases[stream][slot] = weakref.ref(frame, lambda _ref, slot=slot: leased.discard(slot))
         return frame
 
     def close(self, timeout_s: float = 10.0) -> None:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import replace
 
 import numpy as np
 
@@ -90,14 +89,16 @@ class SimStation:
         def tactile(name: str, left: bool, cfg) -> FrameStream:
             gel = self.scenario.gel_left if left else self.scenario.gel_right
 
+            scaled = gel.gain != 1.0 or gel.drift_per_s != 0.0
+
             def capture() -> object:
-                contacts = self.world.contacts()
-                state = contact_state(contacts[0] if left else contacts[1], pad, mirror=not left)
-                if state.in_contact and (gel.gain != 1.0 or gel.drift_per_s != 0.0):
-                    # This gel's response today: the image shows gain(t) x the force (the
-                    # renderer's depth is linear in it by default).
-                    state = replace(state, normal_force_n=state.normal_force_n * gel.gain_at(self.world.t_s))
-                return state
+                contact = self.world.contacts()[0 if left else 1]
+                # This gel's response today: the image shows gain(t) x the force (the renderer's
+                # depth is linear in it by default); only in contact (``ContactState.in_contact``).
+                touching = (contact.normal_force_n > 0.0 and contact.semi_width_m > 0.0
+                            and contact.semi_length_m > 0.0)
+                gain = gel.gain_at(self.world.t_s) if scaled and touching else None
+                return contact_state(contact, pad, mirror=not left, gain=gain)
 
             render = self.hardware.stream_renderer(name, cup)
             stream = FrameStream(
