@@ -20,7 +20,13 @@ RGB cameras drawn there.
 Prints the machine reference (``benchmarks/machine_reference.py``) before and after: compare factors
 from different days as ratios to it.
 
+With a render process, its CPU time per episode is printed beside this process's: on an idle 2-core
+machine the two run side by side, so the larger of the two CPU figures bounds the wall-clock factor.
+``--spin-s 0`` makes both sides block at once instead of busy-polling first (``render_process.SPIN_S``),
+so that each CPU figure is that side's own work alone (what to compare on a shared machine).
+
 Usage: python benchmarks/bench_sim.py [--mode reflex|manual] [--seed S] [--repeat N] [--cv-threads N]
+                                      [--spin-s S]
 The best of ``--repeat`` runs is reported (the machine is shared; the minimum is the least disturbed).
 OpenCV runs single-threaded by default, as the station does (``--cv-threads 0`` keeps OpenCV's pool):
 the per-frame operations are too small to gain from threads and only contend on a small CPU.
@@ -38,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.machine_reference import measure_reference
 from controller.sim.episode import EpisodeConfig, EpisodeRunner
-from controller.sim.render_process import ALL_STREAMS, CAMERAS_ONLY, RenderProcess
+from controller.sim.render_process import ALL_STREAMS, CAMERAS_ONLY, SPIN_S, RenderProcess
 from controller.sim.station import SimStation, StationHardware
 from controller.tactile import TactileProcessor
 from controller.types import ControlMode
@@ -50,7 +56,8 @@ class _Timer:
 
 
 def closed_loop(mode: ControlMode, seed: int, hardware=None, renderer=None):
-    """One full episode; returns (result, commands, pipeline seconds, the station hardware)."""
+    """One full episode; returns (result, commands, tactile pipeline CPU seconds, the station
+    hardware, this process's CPU seconds, the render process's CPU seconds or None)."""
     runner = EpisodeRunner(EpisodeConfig(mode=mode, seed=seed, render_images=True), hardware=hardware,
                            renderer=renderer)
     follower = runner.station.follower
@@ -73,18 +80,21 @@ def closed_loop(mode: ControlMode, seed: int, hardware=None, renderer=None):
     process = TactileProcessor.process
 
     def timed_process(self, frame):
-        t = time.perf_counter()
+        t = time.process_time()
         try:
             return process(self, frame)
         finally:
-            pipeline.seconds += time.perf_counter() - t
+            pipeline.seconds += time.process_time() - t
 
+    worker0 = renderer.worker_cpu_s() if renderer is not None else 0.0
     TactileProcessor.process = timed_process  # type: ignore[method-assign]
     try:
         result = runner.run()
     finally:
         TactileProcessor.process = process  # type: ignore[method-assign]
-    return result, commands, pipeline.seconds, runner.hardware, time.process_time() - cpu0
+    cpu = time.process_time() - cpu0
+    worker = renderer.worker_cpu_s() - worker0 if renderer is not None else None
+    return result, commands, pipeline.seconds, runner.hardware, cpu, worker
 
 
 def simulator_only(
@@ -136,7 +146,7 @@ def simulator_only(
 
 
 def report(label: str, mode: str, seed: int, best_loop, best_sim) -> None:
-    result, pipeline_s, loop_cpu = best_loop
+    result, pipeline_s, loop_cpu, worker_cpu = best_loop
     sim_wall, frames, sim_span, sim_cpu = best_sim
     print(f"== images rendered {label}")
     print(
@@ -147,11 +157,11 @@ def report(label: str, mode: str, seed: int, best_loop, best_sim) -> None:
         f"closed loop (physics + 4 streams + tactile pipeline + reflex + teleop): {result.wall_s:.3f} s wall "
         f"-> {result.speed_factor:.1f}x real time"
     )
-    print(f"  of which tactile pipeline (every tactile frame, both sensors): {pipeline_s:.3f} s")
-    print(
-        f"  without the pipeline: {result.duration_s / max(result.wall_s - pipeline_s, 1e-9):.1f}x real time"
-    )
     print(f"  CPU time of this process: {loop_cpu:.3f} s -> {result.duration_s / loop_cpu:.1f}x")
+    print(f"    of which tactile pipeline (every tactile frame, both sensors): {pipeline_s:.3f} s CPU")
+    if worker_cpu is not None:
+        print(f"  CPU time of the render process: {worker_cpu:.3f} s -> "
+              f"{result.duration_s / worker_cpu:.1f}x")
     print(
         f"simulator only (physics + all 4 streams rendered, {frames} frames): {sim_wall:.3f} s wall for "
         f"{sim_span:.2f} s -> {sim_span / sim_wall:.1f}x real time"
@@ -167,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--cv-threads", type=int, default=1, help="cv2.setNumThreads (0: OpenCV's default)")
+    parser.add_argument("--spin-s", type=float, default=SPIN_S,
+                        help="render-process busy-poll before blocking (0: CPU figures are work alone)")
     args = parser.parse_args(argv)
     if args.cv_threads > 0:
         import cv2
@@ -175,8 +187,9 @@ def main(argv: list[str] | None = None) -> int:
     mode = ControlMode(args.mode)
     print(measure_reference().line(), flush=True)
     hardware = StationHardware()
-    with (RenderProcess(hardware.config, ALL_STREAMS) as all_streams,
-          RenderProcess(hardware.config, CAMERAS_ONLY) as cameras):
+    print(f"busy-poll before blocking: {args.spin_s * 1e3:g} ms (the render process and this one)")
+    with (RenderProcess(hardware.config, ALL_STREAMS, spin_s=args.spin_s) as all_streams,
+          RenderProcess(hardware.config, CAMERAS_ONLY, spin_s=args.spin_s) as cameras):
         for renderer in (all_streams, cameras):  # warm-up: each worker builds its renderers
             closed_loop(mode, args.seed, hardware, renderer)
         for label, process in (("in this process", None),
@@ -184,14 +197,14 @@ def main(argv: list[str] | None = None) -> int:
                                ("in a render process: the two RGB cameras", cameras)):
             best_loop = best_sim = None
             for _ in range(max(1, args.repeat)):
-                result, commands, pipeline_s, hardware, loop_cpu = closed_loop(mode, args.seed, hardware,
-                                                                               process)
+                result, commands, pipeline_s, hardware, loop_cpu, worker_cpu = closed_loop(
+                    mode, args.seed, hardware, process)
                 sim_start = min(t for t, _, _ in commands)
                 span = result.duration_s - sim_start
                 sim_wall, sim_cpu, frames = simulator_only(args.seed, commands, span, sim_start, hardware,
                                                            process)
                 if best_loop is None or result.wall_s < best_loop[0].wall_s:
-                    best_loop = (result, pipeline_s, loop_cpu)
+                    best_loop = (result, pipeline_s, loop_cpu, worker_cpu)
                 if best_sim is None or sim_wall < best_sim[0]:
                     best_sim = (sim_wall, frames, span, sim_cpu)
             assert best_loop is not None and best_sim is not None
@@ -199,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         # The lumped physics alone (arm, gripper, cup, table, exposures; nothing rendered): the
         # figure to set beside a physics engine's (hardware.md §5.1: a lumped-cup MuJoCo scene ran
         # at about 110x real time on a 2-core machine).
-        result, commands, _, hardware, _ = closed_loop(mode, args.seed, hardware, None)
+        result, commands, _, hardware, _, _ = closed_loop(mode, args.seed, hardware, None)
         sim_start = min(t for t, _, _ in commands)
         span = result.duration_s - sim_start
         best = None

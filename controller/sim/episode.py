@@ -23,9 +23,10 @@ actually took the robot; paper §Method "Collection-time role").
 from __future__ import annotations
 
 import math
+import operator
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from controller.assembly import build_control, build_devices, calibrate_tactile, open_station
@@ -451,8 +452,16 @@ def operator_view(station: SimStation, state: FollowerState, record: StepRecord 
     )
 
 
+_RECORD_FIELDS = tuple(f.name for f in fields(FrameRecord))
+_record_values = operator.attrgetter(*_RECORD_FIELDS)
+_I_ACTION = _RECORD_FIELDS.index("action")
+
+
 def _with_action(record: FrameRecord, next_state: FollowerState) -> FrameRecord:
-    return replace(record, action=next_state.as_vector())
+    # ``dataclasses.replace`` without its per-field Python loop (once per 30 Hz frame).
+    values = list(_record_values(record))
+    values[_I_ACTION] = next_state.as_vector()
+    return FrameRecord(*values)
 
 
 def run_episode(config: EpisodeConfig, sink: Callable[[FrameRecord], None] | None = None) -> EpisodeResult:

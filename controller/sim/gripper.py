@@ -130,19 +130,38 @@ class GripperSim:
         if abs(error) <= cfg.deadband_mm:
             error = 0.0
         desired = error / cfg.time_constant_s
-        v = max(-cfg.max_speed_mm_s, min(cfg.max_speed_mm_s, desired))
-        drive = min(max(self.drive_mm + v * dt_s, -cfg.stroke_mm), 2.0 * cfg.stroke_mm)
+        # The clamps below are min/max written out (same results, NaN and ±0 included: max(a, b)
+        # is a unless b > a); this runs at 500 Hz.
+        vmax = cfg.max_speed_mm_s
+        v = desired if desired < vmax else vmax
+        v = v if v > -vmax else -vmax
+        stroke = cfg.stroke_mm
+        drive = self.drive_mm + v * dt_s
+        drive = -stroke if -stroke > drive else drive
+        drive = 2.0 * stroke if 2.0 * stroke < drive else drive
         self.blocked = False
         # One evaluation of the wall: at the opening end of the play (where a wall that reaches the
-        # fingers holds them).
-        at_open_end = self._fingers_for(drive, True)
+        # fingers holds them). ``_fingers_for``, inlined.
+        centre = drive + self.zero_offset_mm
+        half = 0.5 * cfg.backlash_mm
+        high = centre + half
+        at_open_end = 0.0 if high < 0.0 else high
+        at_open_end = stroke if stroke < at_open_end else at_open_end
         if v >= 0.0 and touches_at is not None:
             force = 0.0  # not compared with the limit when the fingers do not close
             loaded = touches_at(at_open_end)
         else:
             force = resisting_force_at(at_open_end)
             loaded = force > 0.0
-        fingers = at_open_end if loaded else self._fingers_for(drive, False)
+        if loaded:
+            fingers = at_open_end
+        else:
+            low = centre - half
+            fingers = self.opening_mm
+            fingers = low if low > fingers else fingers
+            fingers = high if high < fingers else fingers
+            fingers = 0.0 if fingers < 0.0 else fingers
+            fingers = stroke if stroke < fingers else fingers
         if v < 0.0 and force > self.force_limit_n:
             drive, fingers = self.drive_mm, self.opening_mm  # the motor cannot push harder: it stalls
             self.blocked = True

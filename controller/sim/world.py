@@ -189,6 +189,9 @@ class SimWorld:
         self._tcp_prev = self._tcp
         self._vel = (0.0, 0.0, 0.0)
         self._acc = (0.0, 0.0, 0.0)
+        # Bound once: the gripper asks them at every physics step.
+        self._resisting = self._resisting_force_at
+        self._touches = self._touches_at
 
     # --- time ---------------------------------------------------------------------------------------
 
@@ -311,7 +314,7 @@ class SimWorld:
                 self._update_tcp()
             self._update_tcp_motion(dt * k)
         self._update_disturbance()
-        self.gripper.step(dt, self._resisting_force_at, self._touches_at)
+        self.gripper.step(dt, self._resisting, self._touches)
         mode = self.mode
         if mode is CupMode.GRASPED:
             self._step_grasped()
