@@ -16,7 +16,6 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import replace
 
 import numpy as np
 
@@ -90,14 +89,16 @@ class SimStation:
         def tactile(name: str, left: bool, cfg) -> FrameStream:
             gel = self.scenario.gel_left if left else self.scenario.gel_right
 
+            scaled = gel.gain != 1.0 or gel.drift_per_s != 0.0
+
             def capture() -> object:
-                contacts = self.world.contacts()
-                state = contact_state(contacts[0] if left else contacts[1], pad, mirror=not left)
-                if state.in_contact and (gel.gain != 1.0 or gel.drift_per_s != 0.0):
-                    # This gel's response today: the image shows gain(t) x the force (the
-                    # renderer's depth is linear in it by default).
-                    state = replace(state, normal_force_n=state.normal_force_n * gel.gain_at(self.world.t_s))
-                return state
+                contact = self.world.contacts()[0 if left else 1]
+                # This gel's response today: the image shows gain(t) x the force (the renderer's
+                # depth is linear in it by default); only in contact (``ContactState.in_contact``).
+                touching = (contact.normal_force_n > 0.0 and contact.semi_width_m > 0.0
+                            and contact.semi_length_m > 0.0)
+                gain = gel.gain_at(self.world.t_s) if scaled and touching else None
+                return contact_state(contact, pad, mirror=not left, gain=gain)
 
             render = self.hardware.stream_renderer(name, cup)
             stream = FrameStream(
@@ -113,6 +114,7 @@ class SimStation:
         self.tactile_right = tactile("tactile_right", False, sim.tactile_right)
         self.streams = (self.front_camera, self.wrist_camera, self.tactile_left, self.tactile_right)
         self._step_hooks: list[Callable[[], None]] = []
+        self._renderer: RenderProcess | None = None
         for stream in self.streams:
             stream.expose(self.world.t_s)
 
@@ -140,6 +142,7 @@ class SimStation:
         cup_name = self.scenario.cup.name
         if renderer is not None:
             streams = tuple(n for n in streams if n in renderer.streams)
+        self._renderer = renderer
         for name in streams:
             stream: FrameStream = getattr(self, name)
             if renderer is None:
@@ -178,6 +181,8 @@ class SimStation:
                     next_exposure = min(stream.next_capture_s for stream in streams)
                 for hook in hooks:
                     hook()
+            if self._renderer is not None:
+                self._renderer.flush()  # the exposures just taken go to the render process at once
 
 
 class RealtimeDriver:
