@@ -1,25 +1,24 @@
-"""Purge: physically remove soft-deleted episodes from a dataset, so lerobot no longer loads them.
+"""Compaction: rebuild a dataset without some episodes (or with one more), swapped in atomically.
 
-A soft delete (``DatasetWriter.delete_episode``) only marks the episode in the sidecar: it leaves
-queues, screening and training, and can be restored, but the LeRobot files still hold it.
-``purge_deleted`` compacts the dataset: it builds the dataset again without the soft-deleted
-episodes, next to the live one (``.<name>.purge-new``, hard links for every unchanged file), then
-swaps the two directories in one ``renameat2(RENAME_EXCHANGE)``:
+The machinery under the trash (``storage.trash``): a deleted episode leaves the LeRobot files at once,
+a restore appends it again, a purge empties the trash. ``build_without`` builds the dataset again
+without the given episodes, next to the live one (``.<name>.purge-new``, hard links for every
+unchanged file); ``swap_in`` swaps the two directories in one ``renameat2(RENAME_EXCHANGE)``:
 
 * the kept episodes are renumbered ``0..N-1`` in their old order: the data parquet (``episode_index``
   and the global ``index``), ``meta/episodes`` rows (indices, ranges, their ``episode_index`` /
   ``index`` stats), ``meta/stats.json`` (re-aggregated from the kept episodes), ``meta/info.json``;
   files keep their (chunk, file) names, so the sorted file order stays the episode order;
-* a purged episode's data, video, metadata, sidecar record and step log are gone; the kept ones'
-  sidecar records (``original_episode_index`` added) and ``steplogs/episode_NNNNNN.csv`` follow them;
-* ``meta/reflex_station/compactions.json`` appends the old → new map with a unique id, so the index
-  (``storage.index.compaction``) moves labels, screening and interrupted flags with their episodes,
-  now or at the next start-up / reindex if it was not reachable.
+* the kept ones' sidecar records (``original_episode_index`` added) and ``steplogs/episode_NNNNNN.csv``
+  follow them;
+* ``meta/reflex_station/compactions.json`` appends each change (``Compaction``, with a unique id), so
+  the index (``storage.index.compaction``) moves labels, screening and interrupted flags with their
+  episodes, now or at the next start-up / reindex if it was not reachable.
 
 Crash safety: until the exchange the live dataset is untouched; the exchange is atomic, so a kill at
 any moment leaves the old dataset or the new one, each complete and loadable. What a kill leaves
-beside it (``.<name>.purge-new`` / ``.purge-old``) is garbage, removed by the next purge or start-up.
-The purge runs under the dataset's writer lock and refuses while an episode is staged.
+beside it (``.<name>.purge-new`` / ``.purge-old``) is garbage, removed by the next rebuild or start-up.
+Every rebuild runs under the dataset's writer lock and refuses while an episode is staged.
 """
 
 from __future__ import annotations
@@ -30,8 +29,6 @@ import errno
 import fcntl
 import os
 import shutil
-import time
-import uuid
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,9 +40,8 @@ import pyarrow.parquet as pq
 
 from storage import layout
 from storage.atomic import dumps_json, fsync_dir, fsync_file
-from storage.dataset import episode_meta_files, load_state, read_json
+from storage.dataset import episode_meta_files, read_json
 from storage.errors import DatasetError, DatasetLockedError, storage_error
-from storage.staging import staged_episode_dirs
 from storage.stats import aggregate, numeric_stats, to_json
 from storage.steplogs import STEPLOG_DIR, episode_log_name
 from storage.tables import PARQUET_OPTIONS, stats_from_row
@@ -60,7 +56,13 @@ _AT_FDCWD = -100
 
 @dataclass(frozen=True)
 class Compaction:
-    """One purge: ``purged`` old indices removed; ``renumbered`` old → new for every kept episode."""
+    """One change of a dataset's episode numbering, replayed once by the index.
+
+    ``kind``: ``purge`` (before the trash: ``purged`` old indices removed for good), ``trash``
+    (``purged`` moved to the trash, ``bundles`` old index → trash slot, ``storage.trash``),
+    ``restore`` (``restored`` = (slot, new index): a trashed episode appended again) or
+    ``empty_trash`` (``emptied`` slots removed for good). ``renumbered``: old → new of every kept
+    episode (empty when nothing moved)."""
 
     id: str
     at_wall_s: float
@@ -70,32 +72,33 @@ class Compaction:
     episodes_after: int
     frames_before: int
     frames_after: int
+    kind: str = "purge"
+    bundles: dict[int, int] = field(default_factory=dict)
+    restored: tuple[int, int] | None = None
+    emptied: tuple[int, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
-        return {"id": self.id, "at_wall_s": self.at_wall_s, "purged": list(self.purged),
-                "renumbered": {str(k): v for k, v in sorted(self.renumbered.items())},
-                "episodes_before": self.episodes_before, "episodes_after": self.episodes_after,
-                "frames_before": self.frames_before, "frames_after": self.frames_after}
+        out: dict[str, Any] = {
+            "id": self.id, "at_wall_s": self.at_wall_s, "purged": list(self.purged),
+            "renumbered": {str(k): v for k, v in sorted(self.renumbered.items())},
+            "episodes_before": self.episodes_before, "episodes_after": self.episodes_after,
+            "frames_before": self.frames_before, "frames_after": self.frames_after}
+        if self.kind != "purge":
+            out.update(kind=self.kind, bundles={str(k): v for k, v in sorted(self.bundles.items())},
+                       restored=None if self.restored is None else list(self.restored),
+                       emptied=list(self.emptied))
+        return out
 
     @staticmethod
     def from_json(d: Mapping[str, Any]) -> Compaction:
+        restored = d.get("restored")
         return Compaction(str(d["id"]), float(d["at_wall_s"]), tuple(int(e) for e in d["purged"]),
                           {int(k): int(v) for k, v in d["renumbered"].items()}, int(d["episodes_before"]),
-                          int(d["episodes_after"]), int(d["frames_before"]), int(d["frames_after"]))
-
-
-@dataclass(frozen=True)
-class PurgeReport:
-    root: Path
-    compaction: Compaction | None  # None: no soft-deleted episode, nothing changed
-    lock_fd: int | None = field(default=None, repr=False)  # the new tree's lock, when the caller held one
-
-    def line(self) -> str:
-        c = self.compaction
-        if c is None:
-            return f"{self.root}: no soft-deleted episode to purge"
-        return (f"{self.root}: purged episodes {list(c.purged)}; {c.episodes_after} episodes "
-                f"({c.frames_after} frames) renumbered 0..{c.episodes_after - 1} (compaction {c.id})")
+                          int(d["episodes_after"]), int(d["frames_before"]), int(d["frames_after"]),
+                          kind=str(d.get("kind", "purge")),
+                          bundles={int(k): int(v) for k, v in (d.get("bundles") or {}).items()},
+                          restored=None if restored is None else (int(restored[0]), int(restored[1])),
+                          emptied=tuple(int(e) for e in d.get("emptied") or ()))
 
 
 def load_compactions(root: Path) -> list[Compaction]:
@@ -141,66 +144,49 @@ def _lock(path: Path) -> int:
     return fd
 
 
-def purge_deleted(root: str | os.PathLike[str], *, lock_held: bool = False,
-                  wall_clock: Callable[[], float] = time.time,
-                  before_swap: Callable[[Path], None] | None = None) -> PurgeReport:
-    """Remove every soft-deleted episode from ``root`` (see the module doc); returns what it did.
-
-    ``lock_held``: the caller (a ``DatasetWriter``) holds the dataset's lock; the report then carries
-    the lock fd of the new tree, already locked, which the caller keeps instead of its old one.
-    ``before_swap`` is called with the finished new tree just before the exchange (tests kill there).
-    """
-    from storage.writer import load_deleted
-
-    root = Path(root)
-    state = load_state(root)
-    old_fd = None if lock_held else _lock(root / layout.LOCK_PATH)
+def swap_in(root: Path, tmp: Path, before_swap: Callable[[Path], None] | None = None) -> int:
+    """Make the finished tree ``tmp`` the live ``root`` in one atomic exchange; returns the lock fd of
+    the new tree (taken before the exchange, so the dataset is never unlocked), which the caller
+    keeps (a writer) or closes. Until the exchange ``root`` is untouched; on any failure before it the
+    copy is removed and the error raised. ``before_swap(tmp)`` is a test hook (kill there)."""
     new_fd: int | None = None
     try:
-        if staged_episode_dirs(root):
-            raise DatasetError(f"{root}: an episode is being recorded or awaits recovery; purge after it "
-                               f"is saved or recovered (`reflex-station fsck {root} --repair`)")
-        if state.problems:
-            raise DatasetError(f"{root}: needs repair before a purge: " + "; ".join(state.problems))
-        total = state.total_episodes
-        purged = sorted(e for e in load_deleted(root) if 0 <= e < total)
-        remove_leftovers(root)
-        if not purged:
-            return PurgeReport(root, None)
-        kept = [e for e in range(total) if e not in set(purged)]
-        new_of = {old: new for new, old in enumerate(kept)}
-        tmp = root.parent / f".{root.name}{NEW_SUFFIX}"
-        try:
-            frames_after = _build(root, tmp, state, purged, new_of)
-            compaction = Compaction(uuid.uuid4().hex, wall_clock(), tuple(purged), new_of, total,
-                                    len(kept), state.total_frames, frames_after)
-            history = [c.to_json() for c in load_compactions(root)] + [compaction.to_json()]
-            _write(tmp / COMPACTIONS_PATH, dumps_json({"compactions": history}))
-            _write(tmp / layout.DELETED_PATH, dumps_json({"deleted": {}}))
-            new_fd = _lock(tmp / layout.LOCK_PATH)
-            _fsync_tree(tmp)
-            if before_swap is not None:
-                before_swap(tmp)
-            exchange_dirs(root, tmp)  # the commit point
-        except BaseException:  # not swapped: the live dataset is untouched; drop the copy
-            if new_fd is not None:
-                os.close(new_fd)
-                new_fd = None
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        with contextlib.suppress(OSError):
-            fsync_dir(root.parent)
-        old = root.parent / f".{root.name}{OLD_SUFFIX}"
-        with contextlib.suppress(OSError):
-            os.rename(tmp, old)
-        shutil.rmtree(old, ignore_errors=True)
-        report = PurgeReport(root, compaction, new_fd if lock_held else None)
-        if not lock_held and new_fd is not None:
+        new_fd = _lock(tmp / layout.LOCK_PATH)
+        _fsync_tree(tmp)
+        if before_swap is not None:
+            before_swap(tmp)
+        exchange_dirs(root, tmp)  # the commit point
+    except BaseException:
+        if new_fd is not None:
             os.close(new_fd)
-        return report
-    finally:
-        if old_fd is not None:
-            os.close(old_fd)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    with contextlib.suppress(OSError):
+        fsync_dir(root.parent)
+    old = root.parent / f".{root.name}{OLD_SUFFIX}"
+    with contextlib.suppress(OSError):
+        os.rename(tmp, old)
+    shutil.rmtree(old, ignore_errors=True)
+    return new_fd
+
+
+def build_without(root: Path, tmp: Path, state: Any, removed: list[int]) -> tuple[dict[int, int], int]:
+    """Write into ``tmp`` the dataset without the episodes ``removed``, the rest renumbered
+    ``0..N-1`` (see the module doc); returns (old → new of the kept episodes, frames after).
+    ``compactions.json`` and ``deleted.json`` are left for the caller to write."""
+    total = state.total_episodes
+    kept = [e for e in range(total) if e not in set(removed)]
+    new_of = {old: new for new, old in enumerate(kept)}
+    return new_of, _build(root, tmp, state, removed, new_of)
+
+
+def new_tree_path(root: Path) -> Path:
+    return root.parent / f".{root.name}{NEW_SUFFIX}"
+
+
+def append_compaction(tmp: Path, root: Path, compaction: Compaction) -> None:
+    history = [c.to_json() for c in load_compactions(root)] + [compaction.to_json()]
+    _write(tmp / COMPACTIONS_PATH, dumps_json({"compactions": history}))
 
 
 def _write(path: Path, data: bytes) -> None:
@@ -400,29 +386,31 @@ EXIT_OK, EXIT_ERROR, EXIT_BAD = 0, 1, 2
 
 
 def run(dataset: str, db_url: str | None, out: Any = None, err: Any = None) -> int:
-    """``reflex-station purge DATASET``: purge, then bring the index along (exit 0 / 2 refused)."""
+    """``reflex-station purge DATASET``: empty the trash for good, then bring the index along (exit 0 /
+    2 refused)."""
     import sys
 
     from storage.errors import StorageError
+    from storage.trash import purge
 
     out, err = out or sys.stdout, err or sys.stderr
     root = Path(dataset)
     try:
-        report = purge_deleted(root)
+        report = purge(root)
     except (DatasetError, StorageError) as exc:
         hint = (" (stop the station, or purge from the station: POST /api/datasets/{id}/purge)"
                 if isinstance(exc, DatasetLockedError) else "")
         print(f"reflex-station purge: error: {exc}{hint}", file=err)
         return EXIT_BAD
     print(report.line(), file=out)
-    if report.compaction is not None:
+    if report.changed:
         try:
             _sync_index(root, db_url)
         except Exception as exc:  # the purge is done on disk; the index catches up on its next write
             print(f"reflex-station purge: the index was not updated ({exc}); it follows at the next "
                   f"`reflex-station reindex {root}` or station start", file=err)
             return EXIT_ERROR
-        print("index updated: labels and screening follow their episodes", file=out)
+        print("index updated: labels of purged episodes are kept in an archive dataset row", file=out)
     return EXIT_OK
 
 
@@ -442,11 +430,12 @@ def _sync_index(root: Path, db_url: str | None) -> None:
 def register(subparsers: Any) -> None:
     """``reflex-station purge`` (see ``server.cli``)."""
     parser = subparsers.add_parser(
-        "purge", help="physically remove soft-deleted episodes (lerobot no longer loads them)",
-        description="Remove every soft-deleted episode from the dataset's LeRobot files and renumber the "
-        "others 0..N-1 (crash-safe: built beside the dataset, then swapped in atomically); the index "
-        "moves labels, screening and flags with their episodes. Irreversible. Exit 0 done, 2 refused "
-        "(not a dataset, recording or locked by a running station, needs repair), 1 index not updated.")
+        "purge", help="empty the dataset's trash of deleted episodes, for good (irreversible)",
+        description="Delete for good every episode in the dataset's trash (deleted episodes already left "
+        "the LeRobot files; a delete still pending is moved to the trash first). IRREVERSIBLE: a purged "
+        "episode cannot be restored; its index row and labels are kept in an archive dataset row. "
+        "Exit 0 done, 2 refused (not a dataset, recording or locked by a running station, needs repair), "
+        "1 index not updated.")
     parser.add_argument("dataset", help="dataset root directory")
     parser.add_argument("--db", metavar="URL", default=None,
                         help="index database URL (default: as `reflex-station reindex`)")

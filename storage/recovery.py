@@ -22,22 +22,36 @@ log = logging.getLogger("reflex_station.recovery")
 
 
 def recover_dataset(root: Path) -> tuple[str, ...]:
-    """Repair ``root`` if it holds a staged episode; returns the repair's actions (empty: nothing to do).
+    """Repair ``root`` if it holds a staged episode, and move deletes still pending to the trash;
+    returns the actions (empty: nothing to do).
 
     Must run before a writer opens ``root`` (the repair takes the dataset's lock)."""
     from storage.compact import remove_leftovers
 
     root = Path(root)
-    for leftover in remove_leftovers(root):  # an interrupted purge's copy (the live dataset is whole)
-        log.warning("removed %s, left by an interrupted purge", leftover)
-    if not (root / layout.INFO_PATH).is_file() or not staged_episode_dirs(root):
-        return ()
-    from storage.fsck import repair
+    from storage.trash import apply_deletes, remove_trash_leftovers
 
-    report = repair(root)
-    for action in report.actions:
-        log.warning("recovered %s: %s", root, action)
-    return tuple(report.actions)
+    for leftover in remove_leftovers(root):  # an interrupted rebuild's copy (the live dataset is whole)
+        log.warning("removed %s, left by an interrupted delete, restore or purge", leftover)
+    if not (root / layout.INFO_PATH).is_file():
+        return ()
+    for leftover in remove_trash_leftovers(root):
+        log.warning("removed %s from the trash (not listed by the dataset)", leftover)
+    actions: tuple[str, ...] = ()
+    if staged_episode_dirs(root):
+        from storage.fsck import repair
+
+        report = repair(root)
+        for action in report.actions:
+            log.warning("recovered %s: %s", root, action)
+        actions = tuple(report.actions)
+    if not staged_episode_dirs(root):
+        done = apply_deletes(root)  # deletes still pending when the station stopped or was killed
+        if done is not None:
+            log.warning("moved episodes %s of %s to the trash (deleted while recording)",
+                        list(done.purged), root)
+            actions += (f"moved deleted episodes {list(done.purged)} to the trash",)
+    return actions
 
 
 def sync_index(index: Any, root: Path) -> bool:

@@ -69,6 +69,7 @@ from storage.staging import (
     ROWS,
     RowLog,
     recording_record,
+    staged_episode_dirs,
     video_staging_name,
 )
 from storage.stats import ImageStats
@@ -199,6 +200,7 @@ class DatasetWriter:
         self._stats_every = image_stats_every
         self._copy = copy_images
         self._lock = threading.Lock()
+        self._rebuild_lock = threading.Lock()  # one trash / restore rebuild at a time
         self._episode: _Episode | None = None
         self._lock_fd: int | None = None
         self._encoder_process: EncoderProcess | None = None  # own_process: started with the writer
@@ -633,43 +635,112 @@ class DatasetWriter:
         return int(episode)
 
     def deleted_episodes(self) -> dict[int, dict[str, Any]]:
+        """Pending deletes: marked, not yet moved to the trash (an episode was recording)."""
         return load_deleted(self.root)
 
-    def delete_episode(self, episode: int, reason: str = "") -> None:
-        """Soft-delete: mark the episode deleted in the sidecar (files untouched; ``restore_episode``;
-        ``purge_deleted`` removes it from the LeRobot files)."""
-        e = self._check_index(episode)
-        deleted = load_deleted(self.root)
-        deleted[e] = {"deleted_wall_s": self._wall(), "reason": reason}
-        _write_deleted(self.root, deleted)
+    def _busy_locked(self) -> bool:
+        return self._episode is not None or bool(staged_episode_dirs(self.root))
+
+    def mark_deleted(self, episode: int, reason: str = "") -> None:
+        """The quick half of a delete: the mark (out of queues, screening and training at once)."""
+        with self._lock:
+            e = self._check_index(episode)
+            deleted = load_deleted(self.root)
+            deleted[e] = {"deleted_wall_s": self._wall(), "reason": reason}
+            _write_deleted(self.root, deleted)
+
+    def delete_episode(self, episode: int, reason: str = "") -> bool:
+        """Delete: mark the episode, then move it out of the LeRobot files into the trash
+        (``storage.trash``). Returns whether it left them now (False: an episode is being recorded;
+        ``apply_pending_deletes`` after its save, or start-up recovery, does it)."""
+        self.mark_deleted(episode, reason)
+        return self.apply_pending_deletes()
+
+    def _swap_locked(self, prepared: Any, before_swap: Any) -> Any:
+        fd = prepared.commit(before_swap)
+        self._release_lock()
+        self._lock_fd = fd  # the new tree's lock, taken before the swap
+        old, self._encoder_process = self._encoder_process, None  # it holds the old tree's lock
+        self._state = load_state(self.root)
+        return old
+
+    def apply_pending_deletes(self, before_swap: Any = None) -> bool:
+        """Move every marked episode to the trash unless an episode is recording / staged; returns
+        whether no mark is left pending. The rebuild runs without the writer's lock (recording may
+        start meanwhile); the exchange happens only if nothing changed since, else it waits."""
+        from storage.trash import pending_marks, prepare_trash
+
+        with self._rebuild_lock:
+            with self._lock:
+                if self._busy_locked():
+                    return not pending_marks(self.root, self._state, load_deleted(self.root))
+                state, marks = self._state, load_deleted(self.root)
+            prepared = prepare_trash(self.root, state, marks, self._wall)
+            if prepared is None:
+                return True
+            with self._lock:
+                if (self._busy_locked() or load_deleted(self.root) != marks
+                        or load_state(self.root).total_episodes != state.total_episodes):
+                    prepared.abandon()
+                    return False
+                old = self._swap_locked(prepared, before_swap)
+        if old is not None:
+            old.close()
+        return True
 
     def restore_episode(self, episode: int) -> None:
-        e = self._check_index(episode)
-        deleted = load_deleted(self.root)
-        if e not in deleted:
-            raise EpisodeIndexError(f"episode {e} is not deleted")
-        del deleted[e]
-        _write_deleted(self.root, deleted)
+        """Clear the mark of a pending delete (one still in the LeRobot files)."""
+        with self._lock:
+            e = self._check_index(episode)
+            deleted = load_deleted(self.root)
+            if e not in deleted:
+                raise EpisodeIndexError(f"episode {e} is not deleted")
+            del deleted[e]
+            _write_deleted(self.root, deleted)
 
+    def restore_trashed(self, slot: int, before_swap: Any = None) -> int:
+        """Bring trashed episode ``slot`` back as the last episode; returns its new index. Refused
+        while an episode is being recorded (it would take that episode's index)."""
+        from storage.trash import prepare_restore
+
+        busy = DatasetError("an episode is being recorded or saved; restore after it is saved")
+        with self._rebuild_lock:
+            with self._lock:
+                if self._busy_locked():
+                    raise busy
+                state = self._state
+            prepared = prepare_restore(self.root, state, slot, self._wall)
+            with self._lock:
+                if self._busy_locked() or load_state(self.root).total_episodes != state.total_episodes:
+                    prepared.abandon()
+                    raise busy
+                old = self._swap_locked(prepared, before_swap)
+        if old is not None:
+            old.close()
+        return state.total_episodes
+
+    def trash(self) -> list[Any]:
+        from storage.trash import list_trash
+
+        return list_trash(self.root)
 
     def purge_deleted(self) -> Any:
-        """Physically remove the soft-deleted episodes and renumber the rest (``storage.compact``);
-        returns its ``PurgeReport``. Refused while an episode is being recorded."""
-        from storage.compact import purge_deleted
+        """Empty the trash for good, pending deletes first (``storage.trash.PurgeReport``); refused
+        while an episode is being recorded."""
+        from storage.trash import PurgeReport, empty_trash, load_compactions
 
-        with self._lock:
+        with self._rebuild_lock, self._lock:
             if self._episode is not None:
-                raise DatasetError(f"episode {self._episode.index} is being recorded; purge after it is "
-                                   "saved or discarded")
-            if self._encoder_process is not None:  # it holds the old tree's lock; a new one starts on demand
-                self._encoder_process.close()
-                self._encoder_process = None
-            report = purge_deleted(self.root, lock_held=True, wall_clock=self._wall)
-            if report.lock_fd is not None:  # the new tree's lock, taken before the swap
-                self._release_lock()
-                self._lock_fd = report.lock_fd
-            self._state = load_state(self.root)
-        return report
+                raise DatasetError(f"episode {self._episode.index} is being recorded; purge after it "
+                                   "is saved or discarded")
+            before = len(load_compactions(self.root))
+        if not self.apply_pending_deletes():
+            raise DatasetError("an episode is being recorded; purge after it is saved or discarded")
+        with self._rebuild_lock, self._lock:
+            history = load_compactions(self.root)
+            trashed = next((c for c in history[before:] if c.kind == "trash"), None)
+            items, c = empty_trash(self.root, self._wall)
+        return PurgeReport(self.root, trashed, tuple(items), c)
 
 
 def load_deleted(root: Path) -> dict[int, dict[str, Any]]:

@@ -1,6 +1,8 @@
-"""Purge (``storage.compact``): soft-deleted episodes physically leave the LeRobot files, the rest are
-renumbered 0..N-1 with their frames, videos, sidecar records and step logs, the index moves labels
-with their episodes, and a kill -9 before or after the directory swap leaves a whole dataset."""
+"""Delete, trash, restore and purge (``storage.trash`` over ``storage.compact``): a deleted episode leaves
+the LeRobot files at once (the rest renumbered 0..N-1 with their frames, videos, sidecar records and
+step logs) into a trash beside the dataset, a restore appends it again, a purge empties the trash; the
+index keeps labels with their episodes; a kill -9 before or after the directory swap leaves a whole
+dataset; lerobot 0.6.1 loads the dataset after a delete and after a restore."""
 
 from __future__ import annotations
 
@@ -13,19 +15,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_storage_helpers import enums, image, record, small_features, state
+from test_storage_helpers import enums, frame, image, record, small_features, state
 
 from storage import fsck
-from storage.compact import NEW_SUFFIX, OLD_SUFFIX, load_compactions, purge_deleted
+from storage.compact import NEW_SUFFIX, OLD_SUFFIX, load_compactions
 from storage.errors import DatasetError, DatasetLockedError
 from storage.features import image_key
-from storage.index.models import Dataset, Episode, EpisodeStatus
+from storage.index.models import Dataset, Episode
 from storage.index.reindex import reader_source, reindex
 from storage.index.repo import ensure_annotator, set_label
 from storage.index.schema import open_index
 from storage.reader import DatasetReader
 from storage.recovery import recover_dataset, sync_index
 from storage.steplogs import episode_log_name
+from storage.trash import list_trash, trash_dir
 from storage.writer import DatasetWriter
 
 REPO = Path(__file__).resolve().parent.parent
@@ -66,49 +69,78 @@ def _check_kept(root: Path, kept_old: list[int]) -> None:
     assert fsck.check(root).clean, fsck.check(root).lines()
 
 
-def test_purge_removes_deleted_episodes_and_renumbers_the_rest(tmp_path):
+def _trash_dirs(root: Path) -> list[str]:
+    top = trash_dir(root)
+    return sorted(p.name for p in top.iterdir()) if top.is_dir() else []
+
+
+def test_delete_moves_the_episode_to_the_trash_restore_appends_it_purge_empties_the_trash(tmp_path):
     root = tmp_path / "ds"
     _dataset(root)
     with DatasetWriter(root) as w:
-        w.delete_episode(1, reason="bumped the table")
-        w.delete_episode(3)
-        report = w.purge_deleted()
-        assert report.compaction is not None and report.compaction.purged == (1, 3)
-        assert report.compaction.renumbered == {0: 0, 2: 1}
+        assert w.delete_episode(1, reason="bumped the table") is True  # left the LeRobot files now
+        _check_kept(root, [0, 2, 3])
+        assert w.deleted_episodes() == {}  # nothing pending
+        (item,) = w.trash()
+        assert (item.original_episode_index, item.length, item.task, item.reason) == (
+            1, LENGTHS[1], TASKS[1], "bumped the table")
+        assert _trash_dirs(root) == [f"{item.slot:06d}"] and not (root / ".trash").exists()
         assert not (root.parent / f".{root.name}{NEW_SUFFIX}").exists()
         assert not (root.parent / f".{root.name}{OLD_SUFFIX}").exists()
-        _check_kept(root, [0, 2])
-        assert DatasetReader(root).active_episode_indices() == [0, 1]
-        assert not (root / episode_log_name(2)).exists() and not (root / episode_log_name(3)).exists()
         with pytest.raises(DatasetLockedError):  # the swapped-in tree is locked by this writer
             DatasetWriter(root)
-        record(w, 9, 4, task="after the purge")  # recording continues, as episode 2
-        assert w.purge_deleted().compaction is None  # nothing deleted: nothing changes
+        assert w.restore_trashed(item.slot) == 3  # appended as the last episode
+        _check_kept(root, [0, 2, 3, 1])
+        assert w.trash() == [] and _trash_dirs(root) == []
+        with pytest.raises(DatasetError, match="no episode in trash slot"):
+            w.restore_trashed(item.slot)
+        record(w, 9, 4, task="after the restore")  # recording continues, as episode 4
+        w.delete_episode(0)
+        w.delete_episode(0)  # what was episode 2
+        assert [t.original_episode_index for t in w.trash()] == [0, 0]
+        report = w.purge_deleted()
+        assert [e.task for e in report.emptied] == [TASKS[0], TASKS[2]] and "for good" in report.line()
+        assert w.trash() == [] and _trash_dirs(root) == []
+        assert w.purge_deleted().compaction is None  # an empty trash: nothing changes
     r = DatasetReader(root)
-    assert r.total_episodes == 3 and r.episode(2).task == "after the purge" and r.episode(2).from_index == 11
+    assert [r.episode(i).task for i in range(r.total_episodes)] == [TASKS[3], TASKS[1], "after the restore"]
     assert fsck.check(root).clean
-    assert [c.purged for c in load_compactions(root)] == [(1, 3)]
+    assert [c.kind for c in load_compactions(root)] == ["trash", "restore", "trash", "trash", "empty_trash"]
 
 
-def test_purge_is_refused_while_recording_and_while_another_writer_holds_the_dataset(tmp_path):
+def test_a_delete_while_recording_waits_for_the_save_and_a_pending_delete_is_restored_by_a_mark(tmp_path):
     root = tmp_path / "ds"
     _dataset(root)
     with DatasetWriter(root) as w:
-        w.delete_episode(0)
-        w.start_episode("t")
+        w.start_episode("recording", None)
+        for i in range(3):
+            assert w.add_frame(frame(4, i, w.features)).accepted
+        assert w.delete_episode(1) is False  # deferred: the recording keeps its index 4
+        assert w.delete_episode(2) is False
+        assert DatasetReader(root).total_episodes == 4 and sorted(w.deleted_episodes()) == [1, 2]
         with pytest.raises(DatasetError, match="being recorded"):
-            w.purge_deleted()
-        with pytest.raises(DatasetLockedError):
-            purge_deleted(root)
-        w.discard_episode()
-    assert DatasetReader(root).total_episodes == 4
+            w.restore_trashed(1)
+        w.restore_episode(2)  # a pending delete: the mark is cleared, nothing moves
+        w.save_episode()
+        assert DatasetReader(root).total_episodes == 5
+        assert w.apply_pending_deletes() is True  # what the station does after each save
+        assert [t.original_episode_index for t in w.trash()] == [1]
+        r = DatasetReader(root)
+        assert [r.episode(i).task for i in range(4)] == [TASKS[0], TASKS[2], TASKS[3], "recording"]
+    # A pending delete the station did not apply (stopped or killed): start-up recovery applies it.
+    with DatasetWriter(root) as w:
+        w.mark_deleted(0)
+    assert recover_dataset(root) == ("moved deleted episodes [0] to the trash",)
+    assert DatasetReader(root).total_episodes == 3 and len(list_trash(root)) == 2
+    assert fsck.check(root).clean
 
 
-def test_the_index_moves_labels_and_flags_with_their_episodes(tmp_path):
+def test_the_index_keeps_labels_and_flags_with_their_episodes_through_delete_restore_and_purge(tmp_path):
     root = tmp_path / "ds"
     _dataset(root)
     rec = root / "meta/reflex_station/episodes/chunk-000/episode-000003.json"
     rec.write_text(json.dumps({**json.loads(rec.read_text()), "report": {"recovered": True}}))  # interrupted
+    live_key = str(root.resolve())
     with open_index(f"sqlite:///{tmp_path / 'index.sqlite'}") as db:
         db.run(lambda s: reindex(s, root, reader_source(root)))
 
@@ -119,26 +151,35 @@ def test_the_index_moves_labels_and_flags_with_their_episodes(tmp_path):
                           label(s, 3, "bob", "loose")])
         with db.session() as s:
             ids = {ep.episode_index: ep.id for ep in s.query(Episode)}
-            assert s.get(Episode, ids[3]).interrupted
+
+        def rows():
+            with db.session() as s:
+                return {ep.id: (ep.dataset.root_path, ep.episode_index, ep.status,
+                                [lb.label for lb in ep.labels], ep.interrupted) for ep in s.query(Episode)}
         with DatasetWriter(root) as w:
             w.delete_episode(1)
-            w.purge_deleted()
+            w.delete_episode(2)  # what was episode 3 (interrupted)
         # The index follows on its next write path (start-up sync here; reindex and saves too).
+        assert sync_index(db, root) and not sync_index(db, root)  # applied once
+        got = rows()
+        assert got[ids[0]] == (live_key, 0, "active", [], False)
+        assert got[ids[2]] == (live_key, 1, "active", ["stable"], False)
+        assert got[ids[1]][0] == live_key + "#trash" and got[ids[1]][2:] == ("deleted", ["drop"], False)
+        assert got[ids[3]][0] == live_key + "#trash" and got[ids[3]][2:] == ("deleted", ["loose"], True)
+        slot3 = got[ids[3]][1]
+        with DatasetWriter(root) as w:
+            assert w.restore_trashed(slot3) == 2
         assert sync_index(db, root)
-        assert not sync_index(db, root)  # applied once
+        got = rows()
+        assert got[ids[3]] == (live_key, 2, "active", ["loose"], True)  # the same row, labels and flag
+        with DatasetWriter(root) as w:
+            w.purge_deleted()
+        assert sync_index(db, root)
+        got = rows()
+        assert "#purged-" in got[ids[1]][0] and got[ids[1]][2:4] == ("missing", ["drop"])
+        assert got[ids[3]] == (live_key, 2, "active", ["loose"], True)
         with db.session() as s:
-            rows = {ep.id: ep for ep in s.query(Episode)}
-            live = {ep.episode_index: ep for ep in rows.values()
-                    if ep.dataset.root_path == str(root.resolve())}
-            assert sorted(live) == [0, 1, 2]
-            assert live[1].id == ids[2] and [lb.label for lb in live[1].labels] == ["stable"]
-            assert live[2].id == ids[3] and [lb.label for lb in live[2].labels] == ["loose"]
-            assert live[2].interrupted and not live[1].interrupted
-            gone = rows[ids[1]]
-            assert gone.status == EpisodeStatus.MISSING.value and gone.dataset.root_path.endswith(
-                "#purged-" + load_compactions(root)[-1].id)
-            assert [lb.label for lb in gone.labels] == ["drop"] and gone.extra["purged"]["episode_index"] == 1
-            assert s.query(Dataset).filter_by(root_path=str(root.resolve())).one().compaction_id == \
+            assert s.query(Dataset).filter_by(root_path=live_key).one().compaction_id == \
                 load_compactions(root)[-1].id
         again = db.run(lambda s: reindex(s, root, reader_source(root)))
         assert again.missing == [] and again.added == 0
@@ -148,34 +189,49 @@ _KILLER = textwrap.dedent("""
     import os, signal, sys
     from pathlib import Path
     import storage.compact as compact
-    root, where = Path(sys.argv[1]), sys.argv[2]
+    import storage.trash as trash
+    root, op, where = Path(sys.argv[1]), sys.argv[2], sys.argv[3]
     if where == "after":
         real = compact.exchange_dirs
         def exchange_then_die(a, b):
             real(a, b)
             os.kill(os.getpid(), signal.SIGKILL)
         compact.exchange_dirs = exchange_then_die
-    compact.purge_deleted(root, before_swap=(lambda tmp: os.kill(os.getpid(), signal.SIGKILL))
-                          if where == "before" else None)
+    hook = (lambda tmp: os.kill(os.getpid(), signal.SIGKILL)) if where == "before" else None
+    if op == "delete":
+        trash.apply_deletes(root, before_swap=hook)
+    else:
+        trash.restore(root, trash.list_trash(root)[0].slot, before_swap=hook)
 """)
 
 
+@pytest.mark.parametrize("op", ["delete", "restore"])
 @pytest.mark.parametrize("where", ["before", "after"])
-def test_a_kill_9_around_the_swap_leaves_the_old_or_the_new_dataset_whole(tmp_path, where):
+def test_a_kill_9_around_the_swap_leaves_the_old_or_the_new_dataset_whole(tmp_path, op, where):
     root = tmp_path / "ds"
     _dataset(root)
     with DatasetWriter(root) as w:
-        w.delete_episode(2)
+        if op == "delete":
+            w.mark_deleted(2)  # pending; the killed process applies it
+        else:
+            w.delete_episode(1)
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.run([sys.executable, "-c", _KILLER, str(root), where], env=env, cwd=REPO, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", _KILLER, str(root), op, where], env=env, cwd=REPO,
+                          timeout=120)
     assert proc.returncode == -9
     leftover = root.parent / f".{root.name}{NEW_SUFFIX}"
     assert leftover.exists()  # the copy (before) or the old tree (after) is left beside the dataset
-    _check_kept(root, [0, 1, 2, 3] if where == "before" else [0, 1, 3])
-    assert recover_dataset(root) == () and not leftover.exists()
+    expect = {("delete", "before"): [0, 1, 2, 3], ("delete", "after"): [0, 1, 3],
+              ("restore", "before"): [0, 2, 3], ("restore", "after"): [0, 2, 3, 1]}[op, where]
+    _check_kept(root, expect)
+    recover_dataset(root)  # removes the leftovers (and applies a delete still pending)
+    assert not leftover.exists()
+    assert _trash_dirs(root) == [f"{t.slot:06d}" for t in list_trash(root)]  # the trash matches the dataset
+    assert len(list_trash(root)) == {"delete": 1, "restore": 1 if where == "before" else 0}[op]
     with DatasetWriter(root) as w:  # and the dataset is writable again
-        assert w.purge_deleted().compaction is not None if where == "before" else True
-    _check_kept(root, [0, 1, 3])
+        if op == "restore" and where == "before":
+            w.restore_trashed(list_trash(root)[0].slot)
+    _check_kept(root, [0, 1, 3] if op == "delete" else [0, 2, 3, 1])
 
 
 def test_purge_cli(tmp_path, capsys):
@@ -186,8 +242,8 @@ def test_purge_cli(tmp_path, capsys):
     with DatasetWriter(root) as w:
         w.delete_episode(0)
     assert main(["purge", str(root), "--db", f"sqlite:///{tmp_path / 'index.sqlite'}"]) == 0
-    assert "purged episodes [0]" in capsys.readouterr().out
-    assert DatasetReader(root).total_episodes == 3
+    assert "purged 1 episode(s) for good" in capsys.readouterr().out
+    assert DatasetReader(root).total_episodes == 3 and list_trash(root) == [] and _trash_dirs(root) == []
     assert main(["purge", str(tmp_path / "nothing-here")]) == 2
 
 
