@@ -161,6 +161,7 @@ class RecordingMixin:
             log.error("indexing episode %s failed: %s", rec["episode_index"], exc)
         self._episodes_saved += 1
         self._last_episode = summary
+        self._apply_pending_deletes_async()  # deletes that waited for this save
         return summary
 
     def _index_episode(self, rec: dict[str, Any], summary: dict[str, Any]) -> None:
@@ -176,15 +177,27 @@ class RecordingMixin:
     def episodes(self) -> list[dict[str, Any]]:
         from sqlalchemy import select
 
+        from storage.index.compaction import TRASH_SUFFIX
         from storage.index.models import Dataset, Episode
 
         with self._index.session() as session:
             rows = session.execute(
-                select(Episode, Dataset.name)
+                select(Episode, Dataset.name, Dataset.root_path)
                 .join(Dataset)
                 .order_by(Episode.created_at.desc(), Episode.id.desc())
             ).all()
-            return [_episode_dict(ep, name) for ep, name in rows]
+            live = {root: (i, name) for i, name, root in session.execute(
+                select(Dataset.id, Dataset.name, Dataset.root_path)).all()}
+            out = []
+            for ep, name, root in rows:
+                item = _episode_dict(ep, name)
+                in_trash = root.endswith(TRASH_SUFFIX)
+                # The dataset on disk the row belongs to (a trashed row's own dataset row is the trash).
+                owner = live.get(root[: -len(TRASH_SUFFIX)] if in_trash else root)
+                item["in_trash"] = in_trash
+                item["dataset_id"] = None if "#purged-" in root or owner is None else owner[0]
+                out.append(item)
+            return out
 
     def episode(self, episode_id: int) -> dict[str, Any] | None:
         from sqlalchemy import select
@@ -206,9 +219,12 @@ class RecordingMixin:
             ]
             return out
 
-    # --- deleting and purging episodes (issue #16) ---------------------------------------------------
+    # --- deleting, the trash and purging (issue #16, ``storage.trash``) --------------------------------
 
-    def _episode_root(self, episode_id: int) -> tuple[Any, int]:
+    def _episode_row(self, episode_id: int) -> tuple[str, int, str, str]:
+        """(live dataset root, episode_index, status, where): ``where`` is ``dataset`` or ``trash``
+        (then ``episode_index`` is the trash slot)."""
+        from storage.index.compaction import TRASH_SUFFIX
         from storage.index.models import Episode, EpisodeStatus
 
         with self._index.session() as session:
@@ -217,75 +233,167 @@ class RecordingMixin:
                 raise LookupError(f"no episode with id {episode_id}")
             if ep.status == EpisodeStatus.MISSING.value:
                 raise RuntimeConflict(f"episode {episode_id} is not on disk any more (missing or purged)")
-            return ep.dataset.root_path, ep.episode_index
+            root = ep.dataset.root_path
+            if root.endswith(TRASH_SUFFIX):
+                return root[: -len(TRASH_SUFFIX)], ep.episode_index, ep.status, "trash"
+            return root, ep.episode_index, ep.status, "dataset"
+
+    def _own_writer(self, root: Any) -> Any:
+        """The station's writer when it holds ``root`` (else None: open one for the call)."""
+        with self._lock:
+            if self._writer is not None and Path(root).resolve() == self.dataset_root.resolve():
+                return self._writer
+        return None
 
     def _with_writer(self, root: Any, action: Any) -> Any:
-        """Run ``action(writer)`` with the station's own writer for its dataset (under the runtime
-        lock, so no save interleaves), else with a writer opened for the call (409 when locked)."""
+        """``action(writer)`` with the station's own writer for its dataset, else with a writer opened
+        for the call (409 when another process holds it). Never under the runtime lock: a rebuild
+        takes seconds, and the writer takes its own lock only for the exchange."""
         from storage.writer import DatasetWriter
 
-        root = Path(root)
-        with self._lock:
-            if self._writer is not None and root.resolve() == self.dataset_root.resolve():
-                return action(self._writer)
-        with DatasetWriter(root) as writer:
+        own = self._own_writer(root)
+        if own is not None:
+            return action(own)
+        with DatasetWriter(Path(root)) as writer:
             return action(writer)
 
-    def set_episode_deleted(self, episode_id: int, deleted: bool, reason: str = "") -> dict[str, Any]:
-        """Soft-delete (or restore) an episode: it leaves queues, screening and training; lerobot still
-        loads it until a purge. The index's status follows at once."""
-        from storage.index.models import Episode, EpisodeStatus
-
-        root, index = self._episode_root(episode_id)
-        self._with_writer(root, lambda w: w.delete_episode(index, reason=reason) if deleted
-                          else w.restore_episode(index))
-        status = EpisodeStatus.DELETED if deleted else EpisodeStatus.ACTIVE
+    def _set_status(self, episode_id: int, status: Any) -> None:
+        from storage.index.models import Episode
+        from storage.index.repo import utc_now
 
         def mark(session: Any) -> None:
-            session.get(Episode, episode_id).status = status.value
+            ep = session.get(Episode, episode_id)
+            ep.status, ep.updated_at = status.value, utc_now()
 
         self._index.run(mark)
-        return {"id": episode_id, "episode_index": index, "status": status.value}
 
-    def purge_dataset(self, dataset_id: int) -> dict[str, Any]:
-        """Physically remove a dataset's soft-deleted episodes (``storage.compact``); the index follows."""
-        from storage.index.models import Dataset
+    def set_episode_deleted(self, episode_id: int, deleted: bool, reason: str = "") -> dict[str, Any]:
+        """Delete (or restore) an episode. A delete leaves queues, screening and training at once and
+        the LeRobot files too (into the trash) unless an episode is recording, saving or staged: then
+        after that save (``removed_from_dataset: false``). A restore brings a trashed episode back as
+        the last episode, or clears the mark of a delete still pending."""
+        return self.delete_episode(episode_id, reason) if deleted else self.restore_episode(episode_id)
+
+    def delete_episode(self, episode_id: int, reason: str = "") -> dict[str, Any]:
+        from storage.index.models import EpisodeStatus
         from storage.recovery import sync_index
+
+        root, index, _status, where = self._episode_row(episode_id)
+        if where == "trash":
+            raise RuntimeConflict(f"episode {episode_id} is already in the trash")
+        removed = self._with_writer(root, lambda w: (w.mark_deleted(index, reason=reason),
+                                                     w.apply_pending_deletes())[1])
+        self._set_status(episode_id, EpisodeStatus.DELETED)
+        if removed:
+            sync_index(self._index, Path(root))
+        return {"id": episode_id, "episode_index": index, "status": EpisodeStatus.DELETED.value,
+                "removed_from_dataset": bool(removed),
+                "detail": "moved to the trash: lerobot no longer loads it" if removed else
+                "an episode is being recorded or saved: it leaves the dataset after that save"}
+
+    def restore_episode(self, episode_id: int) -> dict[str, Any]:
+        from storage.index.models import EpisodeStatus
+        from storage.recovery import sync_index
+
+        root, index, status, where = self._episode_row(episode_id)
+        if where == "dataset":
+            if status != EpisodeStatus.DELETED.value:
+                raise RuntimeConflict(f"episode {episode_id} is not deleted")
+            self._with_writer(root, lambda w: w.restore_episode(index))  # a pending delete: the mark only
+            self._set_status(episode_id, EpisodeStatus.ACTIVE)
+            return {"id": episode_id, "episode_index": index, "status": EpisodeStatus.ACTIVE.value,
+                    "restored_to_dataset": False, "detail": "the delete was still pending: mark cleared"}
+        new = self._with_writer(root, lambda w: w.restore_trashed(index))
+        sync_index(self._index, Path(root))
+        return {"id": episode_id, "episode_index": new, "status": EpisodeStatus.ACTIVE.value,
+                "restored_to_dataset": True, "detail": f"appended to the dataset as episode {new}"}
+
+    def _apply_pending_deletes_async(self) -> None:
+        """After a save: move the deletes that waited for it to the trash, off the real-time loop."""
+        import threading
+
+        from storage.recovery import sync_index
+        from storage.writer import load_deleted
+
+        writer, root, index = self._writer, self.dataset_root, self._index
+        if writer is None or index is None or not load_deleted(root):
+            return  # (shutting down: start-up recovery applies them)
+
+        def run() -> None:
+            try:
+                if writer.apply_pending_deletes():
+                    sync_index(index, root)
+            except Exception as exc:  # the marks stay; the next save or start-up applies them
+                self._errors.append(f"moving deleted episodes to the trash failed: {exc}")
+                log.error("moving deleted episodes of %s to the trash failed: %s", root, exc)
+
+        threading.Thread(target=run, name="apply-deletes", daemon=True).start()
+
+    def _dataset_root(self, dataset_id: int) -> str:
+        from storage.index.compaction import TRASH_SUFFIX
+        from storage.index.models import Dataset
 
         with self._index.session() as session:
             ds = session.get(Dataset, dataset_id)
             if ds is None:
                 raise LookupError(f"no dataset with id {dataset_id}")
             root = ds.root_path
-        if "#purged-" in root:
-            raise RuntimeConflict(f"dataset {dataset_id} is the archive of a purge, not a dataset on disk")
-        from storage.writer import DatasetWriter
+        if "#purged-" in root or root.endswith(TRASH_SUFFIX):
+            raise RuntimeConflict(f"dataset {dataset_id} is the archive of a purge or a trash, "
+                                  "not a dataset on disk")
+        return root
 
+    def dataset_trash(self, dataset_id: int) -> dict[str, Any]:
+        """The dataset's deleted episodes: in the trash, or still pending (recording was busy)."""
+        from sqlalchemy import select
+
+        from storage.index.compaction import TRASH_SUFFIX
+        from storage.index.models import Dataset, Episode, EpisodeStatus
+
+        root = self._dataset_root(dataset_id)
+        with self._index.session() as session:
+            rows = session.execute(
+                select(Episode, Dataset.root_path).join(Dataset)
+                .where(Dataset.root_path.in_([root, root + TRASH_SUFFIX]),
+                       Episode.status == EpisodeStatus.DELETED.value)
+                .order_by(Episode.updated_at.desc(), Episode.id.desc())).all()
+            items = []
+            for ep, where in rows:
+                trash = (ep.extra or {}).get("trash") or {}
+                pending = where == root
+                items.append({
+                    "id": ep.id, "task": ep.task, "length_frames": ep.length_frames,
+                    "duration_s": ep.duration_s, "mode": ep.mode, "pending": pending,
+                    "episode_index": ep.episode_index if pending else None,
+                    "deleted_from_index": ep.episode_index if pending else trash.get("episode_index"),
+                    "labels": len(ep.labels)})
+        return {"dataset_id": dataset_id, "count": len(items), "episodes": items}
+
+    def purge_dataset(self, dataset_id: int) -> dict[str, Any]:
+        """Empty a dataset's trash for good, pending deletes first (``storage.trash``); the index
+        keeps the purged rows and their labels in an archive row. Irreversible."""
+        from storage.recovery import sync_index
+
+        root = self._dataset_root(dataset_id)
         with self._lock:
-            own = self._writer if self._writer is not None and \
-                Path(root).resolve() == self.dataset_root.resolve() else None
-            if own is not None and self._recording is not None:
+            own = self._writer is not None and Path(root).resolve() == self.dataset_root.resolve()
+            if own and self._recording is not None:
                 raise RuntimeConflict(f"episode {self._recording['episode_index']} is being recorded; "
                                       "purge after it is saved or discarded")
             if getattr(self, "_purging", False):
                 raise RuntimeConflict("a purge is already running")
             self._purging = True  # start_recording refuses meanwhile; teleop goes on (lock released)
         try:
-            if own is not None:
-                report = own.purge_deleted()
-            else:
-                with DatasetWriter(root) as writer:
-                    report = writer.purge_deleted()
+            report = self._with_writer(root, lambda w: w.purge_deleted())
         finally:
             with self._lock:
                 self._purging = False
-        c = report.compaction
-        if c is not None:
+        if report.changed:
             sync_index(self._index, Path(root))
-        return {"dataset_id": dataset_id, "purged": [] if c is None else list(c.purged),
-                "episodes": None if c is None else c.episodes_after,
-                "renumbered": {} if c is None else {str(k): v for k, v in c.renumbered.items() if k != v},
-                "compaction": None if c is None else c.id, "summary": report.line()}
+        return {"dataset_id": dataset_id, "purged": len(report.emptied),
+                "episodes": [{"task": e.task, "deleted_from_index": e.original_episode_index}
+                             for e in report.emptied],
+                "irreversible": True, "summary": report.line()}
 
     def _record_frame(
         self, rig: _Rig, state: FollowerState, leader, record: StepRecord | None, leader_gripper_mm: float

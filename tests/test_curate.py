@@ -41,7 +41,7 @@ def source(tmp_path_factory: pytest.TempPathFactory) -> Path:
             meta = EpisodeMetadata(CollectionMode.MANUAL, operator="op", object_name="cup", seed=e,
                                    extra={"suggested_outcome": "stable"})
             record(writer, e, n, task=task, metadata=meta)
-        writer.delete_episode(3, reason="operator bumped the table")
+        writer.mark_deleted(3, reason="operator bumped the table")  # a delete still pending (recorder busy)
     return root
 
 

@@ -97,7 +97,7 @@ def write_dataset(root: Path, specs: tuple[Spec, ...], deleted: tuple[int, ...] 
                 assert writer.add_frame(values).accepted
             writer.save_episode()
         for e in deleted:
-            writer.delete_episode(e, reason="operator bumped the table")
+            writer.mark_deleted(e, reason="operator bumped the table")  # pending: still in the files
     return root
 
 

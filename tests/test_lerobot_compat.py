@@ -52,9 +52,9 @@ def test_lerobot_loads_decodes_and_trains(tmp_path, lerobot_python):
     with DatasetWriter(full, small_features(), enums=enums()) as w:
         for e in range(2):
             record(w, e, lengths[e], task=tasks[e], metadata=meta)
-    with DatasetWriter(full) as w:  # appended after a reopen, then one soft-deleted
+    with DatasetWriter(full) as w:  # appended after a reopen, then one delete left pending
         record(w, 2, lengths[2], task=tasks[2], metadata=meta)
-        w.delete_episode(1, reason="ci")
+        w.mark_deleted(1, reason="ci")  # (a pending delete is still in the files: test_purge.py)
     _expected(tmp_path / "full.npz", small_features(), lengths, tasks)
     lean_feats = small_features(tactile_video=False)
     with DatasetWriter(lean, lean_feats, enums=enums()) as w:

@@ -247,40 +247,55 @@ def test_purge_cli(tmp_path, capsys):
     assert main(["purge", str(tmp_path / "nothing-here")]) == 2
 
 
-def test_lerobot_loads_the_purged_dataset_with_the_right_frames(tmp_path):
-    """The real lerobot 0.6.1: N-1 episodes, each with its own frames, images and task after the purge."""
+def test_lerobot_loads_the_dataset_without_a_deleted_episode_and_with_it_after_restore(tmp_path):
+    """The real lerobot 0.6.1, one run over two datasets: right after a delete (N-1 episodes) and after
+    the restore (N, the restored one last), each episode with its own frames, images and task."""
+    import shutil
+
     sys.path.insert(0, str(Path(__file__).resolve().parent / "lerobot_compat"))
-    from test_storage_helpers import frame
     from venv_helper import run_check, venv_python
 
     python = venv_python(build=False)
     if python is None:
         pytest.skip("the lerobot 0.6.1 venv is not built (tests/test_lerobot_compat.py builds it)")
-    root = tmp_path / "ds"
+    root, deleted = tmp_path / "ds", tmp_path / "after-delete"
     lengths, tasks = (9, 6, 7), ("grasp the cup", "grasp the egg", "grasp the plum")
     with DatasetWriter(root, small_features(), enums=enums()) as w:
         for e, n in enumerate(lengths):
             record(w, e, n, task=tasks[e])
-        w.delete_episode(1)
-        w.purge_deleted()
-    arrays = {}
-    for new, old in enumerate((0, 2)):
-        frames = [frame(old, i, small_features()) for i in range(lengths[old])]
-        arrays[f"ep{new}/task"] = np.array(tasks[old])
-        arrays[f"ep{new}/observation.state"] = np.stack([f["observation.state"] for f in frames])
-        arrays[f"ep{new}/action"] = np.stack([f["action"] for f in frames])
-        for key, spec in small_features().items():
-            if spec.is_video:
-                arrays[f"ep{new}/{key}"] = np.stack([image(spec.shape, old, i) for i in range(lengths[old])])
-    np.savez(tmp_path / "expected.npz", **arrays)
-    summary = run_check(python, [root], f"--expected={root}={tmp_path / 'expected.npz'}", timeout=900)
+        assert w.delete_episode(1)
+        shutil.copytree(root, deleted, ignore=shutil.ignore_patterns(".reflex-station.lock"))
+        (slot,) = [t.slot for t in w.trash()]
+        assert w.restore_trashed(slot) == 2
+
+    def expected(order: tuple[int, ...], path: Path) -> Path:
+        arrays = {}
+        for new, old in enumerate(order):
+            frames = [frame(old, i, small_features()) for i in range(lengths[old])]
+            arrays[f"ep{new}/task"] = np.array(tasks[old])
+            arrays[f"ep{new}/observation.state"] = np.stack([f["observation.state"] for f in frames])
+            arrays[f"ep{new}/action"] = np.stack([f["action"] for f in frames])
+            for key, spec in small_features().items():
+                if spec.is_video:
+                    arrays[f"ep{new}/{key}"] = np.stack([image(spec.shape, old, i)
+                                                         for i in range(lengths[old])])
+        np.savez(path, **arrays)
+        return path
+
+    summary = run_check(python, [deleted, root],
+                        f"--expected={deleted}={expected((0, 2), tmp_path / 'deleted.npz')}",
+                        f"--expected={root}={expected((0, 2, 1), tmp_path / 'restored.npz')}", timeout=900)
     assert summary["ok"], summary
-    check = summary["lerobot_checks"][0]
-    assert check["episodes"] == 2 and check["frames"] == lengths[0] + lengths[2]
-    assert check["decoded_images"] == (lengths[0] + lengths[2]) * 4
+    after_delete, after_restore = summary["lerobot_checks"]
+    assert after_delete["episodes"] == 2 and after_delete["frames"] == lengths[0] + lengths[2]
+    assert after_delete["decoded_images"] == (lengths[0] + lengths[2]) * 4
+    assert after_restore["episodes"] == 3 and after_restore["frames"] == sum(lengths)
+    assert after_restore["decoded_images"] == sum(lengths) * 4
 
 
-def test_delete_restore_and_purge_over_rest(tmp_path):
+def test_delete_trash_restore_and_purge_over_rest(tmp_path):
+    """REST round trip with roles: delete (at once, and during a recording: after its save) → trash
+    list → restore (labels kept) → purge (admin only, irreversible)."""
     import time
 
     from server.app import ServerSettings, create_app
@@ -289,36 +304,59 @@ def test_delete_restore_and_purge_over_rest(tmp_path):
 
     op = add_user(tmp_path, "op", "operator")
     adm = add_user(tmp_path, "adm", "admin")
+    ann = add_user(tmp_path, "ann", "annotator")
     app = create_app(ServerSettings(runtime=RuntimeConfig(data_dir=tmp_path)))
     root = tmp_path / "datasets" / "station"
+
+    def take(c, task):
+        assert c.post("/api/recording/start", json={"task": task}).status_code == 200
+        time.sleep(0.5)  # a stop before the first frame is refused (409): record some
+        assert c.post("/api/recording/stop").status_code == 200
+
     with loopback_client(app, op) as c:
         for n in range(3):
-            assert c.post("/api/recording/start", json={"task": f"take {n}"}).status_code == 200
-            time.sleep(0.5)
-            assert c.post("/api/recording/stop").status_code == 200
+            take(c, f"take {n}")
         ids = {e["episode_index"]: e["id"] for e in c.get("/api/episodes").json()["episodes"]}
-        r = c.post(f"/api/episodes/{ids[1]}/delete", json={"reason": "bumped"})
-        assert r.json()["status"] == "deleted" and DatasetReader(root).episode(1).deleted
-        assert c.post(f"/api/episodes/{ids[1]}/restore").json()["status"] == "active"
-        assert c.post(f"/api/episodes/{ids[1]}/delete").status_code == 200
-        assert c.post("/api/episodes/999999/delete").status_code == 404
+        with open_index(f"sqlite:///{tmp_path / 'index.sqlite'}") as db:
+            db.run(lambda s: set_label(s, ids[1], ensure_annotator(s, "ann").id, "drop", note="n"))
         (dataset_id,) = [d["id"] for d in c.get("/api/admin/datasets", headers=adm).json()["datasets"]]
-        assert c.post(f"/api/datasets/{dataset_id}/purge").status_code == 403  # operators cannot purge
-        assert c.post("/api/recording/start", json={"task": "open"}).status_code == 200
-        r = c.post(f"/api/datasets/{dataset_id}/purge", headers=adm)
-        assert r.status_code == 409 and "being recorded" in r.text
-        c.post("/api/recording/discard")
-        r = c.post(f"/api/datasets/{dataset_id}/purge", headers=adm)
-        assert r.status_code == 200, r.text
-        assert r.json()["purged"] == [1] and r.json()["episodes"] == 2 and r.json()["renumbered"] == {"2": 1}
+        r = c.post(f"/api/episodes/{ids[1]}/delete", json={"reason": "bumped"})
+        assert r.status_code == 200 and r.json()["removed_from_dataset"] is True, r.text
+        assert DatasetReader(root).total_episodes == 2 and [t.task for t in list_trash(root)] == ["take 1"]
         listed = {e["id"]: e for e in c.get("/api/episodes").json()["episodes"]}
-        assert listed[ids[2]]["episode_index"] == 1 and listed[ids[2]]["task"] == "take 2"
-        assert listed[ids[1]]["status"] == "missing"
-        assert listed[ids[1]]["dataset"].startswith("station (purged")
-        assert c.post("/api/recording/start", json={"task": "after"}).json()["episode_index"] == 2
-        time.sleep(0.5)  # a stop before the first frame is refused (409): record some, as above
+        assert listed[ids[2]]["episode_index"] == 1 and listed[ids[1]]["status"] == "deleted"
+        assert c.get(f"/api/datasets/{dataset_id}/trash", headers=ann).status_code == 403
+        trash = c.get(f"/api/datasets/{dataset_id}/trash").json()
+        assert [(e["id"], e["pending"], e["deleted_from_index"], e["labels"]) for e in trash["episodes"]] == [
+            (ids[1], False, 1, 1)]
+        assert c.post(f"/api/episodes/{ids[1]}/delete").status_code == 409  # already in the trash
+        assert c.post(f"/api/episodes/{ids[0]}/restore").status_code == 409  # not deleted
+        assert c.post("/api/episodes/999999/delete").status_code == 404
+        # During a recording the delete waits for the save; a restore of a trashed one is refused.
+        assert c.post("/api/recording/start", json={"task": "open"}).status_code == 200
+        r = c.post(f"/api/episodes/{ids[0]}/delete")
+        assert r.json()["removed_from_dataset"] is False and DatasetReader(root).total_episodes == 2
+        assert c.post(f"/api/episodes/{ids[1]}/restore").status_code == 409
+        assert [e["pending"] for e in c.get(f"/api/datasets/{dataset_id}/trash").json()["episodes"]] == [
+            True, False]
+        time.sleep(0.5)
         assert c.post("/api/recording/stop").status_code == 200
-        assert c.post(f"/api/episodes/{ids[1]}/delete").status_code == 409  # purged: not on disk
+        deadline = time.monotonic() + 60
+        while len(list_trash(root)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert [t.task for t in list_trash(root)] == ["take 1", "take 0"]
+        assert [DatasetReader(root).episode(i).task for i in range(2)] == ["take 2", "open"]
+        r = c.post(f"/api/episodes/{ids[1]}/restore")
+        assert r.status_code == 200 and r.json()["episode_index"] == 2, r.text
+        got = c.get(f"/api/episodes/{ids[1]}").json()
+        assert (got["status"], got["episode_index"], [lb["label"] for lb in got["labels"]]) == (
+            "active", 2, ["drop"])
+        assert c.post(f"/api/datasets/{dataset_id}/purge").status_code == 403  # operators cannot purge
+        r = c.post(f"/api/datasets/{dataset_id}/purge", headers=adm)
+        assert r.status_code == 200 and r.json()["purged"] == 1 and r.json()["irreversible"], r.text
+        assert c.get(f"/api/datasets/{dataset_id}/trash").json()["count"] == 0
+        assert c.get(f"/api/episodes/{ids[0]}").json()["status"] == "missing"
+        assert c.post(f"/api/episodes/{ids[0]}/restore").status_code == 409  # purged: gone for good
     reader = DatasetReader(root)
-    assert [reader.episode(i).task for i in range(3)] == ["take 0", "take 2", "after"]
-    assert fsck.check(root).clean
+    assert [reader.episode(i).task for i in range(3)] == ["take 2", "open", "take 1"]
+    assert fsck.check(root).clean and list_trash(root) == []

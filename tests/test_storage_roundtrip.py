@@ -142,17 +142,18 @@ def test_discard_leaves_no_trace(tmp_path):
     assert fsck.check(root).clean
 
 
-def test_soft_delete_and_restore(tmp_path):
+def test_a_pending_delete_and_its_restore(tmp_path):
+    """The mark alone (what a delete leaves while recording; the trash is tested in test_purge.py)."""
     root = tmp_path / "ds"
     _write(root, lengths=(10, 11, 12))
     files = sorted(p for p in root.rglob("*") if p.is_file() and "reflex_station" not in str(p))
     with DatasetWriter(root) as w:
-        w.delete_episode(1, reason="cup slipped out of view")
+        w.mark_deleted(1, reason="cup slipped out of view")
         r = DatasetReader(root)
         assert r.episode(1).deleted and r.episode(1).deletion["reason"] == "cup slipped out of view"
         assert [e.index for e in r.episodes(include_deleted=False)] == [0, 2]
         assert r.active_episode_indices() == [0, 2]
-        assert r.total_episodes == 3  # soft: everything still there
+        assert r.total_episodes == 3  # pending: everything still there
         w.restore_episode(1)
         assert not DatasetReader(root).episode(1).deleted
     assert files == sorted(p for p in root.rglob("*") if p.is_file() and "reflex_station" not in str(p))
@@ -168,6 +169,8 @@ def test_invalid_episode_index_is_an_error_never_a_wipe(tmp_path, bad):
             w.delete_episode(bad)
         with pytest.raises(EpisodeIndexError):
             w.restore_episode(bad)
+        with pytest.raises(EpisodeIndexError):
+            w.mark_deleted(bad)
         with pytest.raises(EpisodeIndexError):
             w.restore_episode(0)  # not deleted
     with pytest.raises(EpisodeIndexError):

@@ -56,19 +56,29 @@ def _lookup(fn: Any, *args: Any) -> dict[str, Any]:
 @router.post("/episodes/{episode_id}/delete")
 def delete_episode(episode_id: Id, who: Annotated[Principal, Depends(operator)], rt: Runtime,
                    body: Annotated[DeleteBody | None, Body()] = None) -> dict[str, Any]:
-    """Soft delete: out of labeling queues, screening and training; undone by ``restore``. lerobot
-    still loads the episode until ``POST /api/datasets/{id}/purge``."""
-    return _lookup(rt.set_episode_deleted, episode_id, True, (body or DeleteBody()).reason)
+    """Delete: out of labeling queues, screening and training at once, and out of the LeRobot files
+    into the dataset's trash (``removed_from_dataset``; false while an episode is being recorded or
+    saved: it leaves them after that save). ``restore`` brings it back; a purge empties the trash."""
+    return _lookup(rt.delete_episode, episode_id, (body or DeleteBody()).reason)
 
 
 @router.post("/episodes/{episode_id}/restore")
 def restore_episode(episode_id: Id, who: Annotated[Principal, Depends(operator)],
                     rt: Runtime) -> dict[str, Any]:
-    return _lookup(rt.set_episode_deleted, episode_id, False)
+    """A trashed episode comes back as the dataset's last episode (labels kept); a delete still
+    pending only loses its mark. 409 while an episode is being recorded."""
+    return _lookup(rt.restore_episode, episode_id)
+
+
+@router.get("/datasets/{dataset_id}/trash")
+def dataset_trash(dataset_id: Id, who: Annotated[Principal, Depends(operator)],
+                  rt: Runtime) -> dict[str, Any]:
+    """The dataset's deleted episodes: in the trash, or still pending (``pending``)."""
+    return _lookup(rt.dataset_trash, dataset_id)
 
 
 @router.post("/datasets/{dataset_id}/purge")
 def purge_dataset(dataset_id: Id, who: Annotated[Principal, Depends(admin_only)],
                   rt: Runtime) -> dict[str, Any]:
-    """Physically remove the dataset's soft-deleted episodes and renumber the rest (irreversible)."""
+    """Empty the dataset's trash for good (irreversible): its episodes cannot be restored after this."""
     return _lookup(rt.purge_dataset, dataset_id)
