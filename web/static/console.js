@@ -24,6 +24,8 @@ const state = {
   socketOpen: false,
   lastSampleAt: 0,              // performance.now() of the newest telemetry sample
   stopping: null,               // {episode, since} while this page's Stop & save is in flight
+  trashShown: false,            // the Trash view was opened (it refreshes with the episode list)
+  role: null,                   // the signed-in user's role (Empty trash is for admins)
 };
 
 function toast(msg, err) {
@@ -419,9 +421,52 @@ async function loadEpisodes() {
   const data = await api("GET", "/episodes").catch(() => null);
   if (!data) return;
   const body = $("episode-table").querySelector("tbody");
-  body.innerHTML = data.episodes.map((e) => `<tr data-episode="${e.episode_index}"><td>${e.episode_index}</td><td>${e.mode}</td>` +
+  // Deleted episodes (in the trash, or pending) are listed in the Trash view; purged ones nowhere.
+  const live = data.episodes.filter((e) => e.status === "active" && !e.in_trash && e.dataset_id !== null);
+  body.innerHTML = live.map((e) => `<tr data-episode="${e.episode_index}"><td>${e.episode_index}</td><td>${e.mode}</td>` +
     `<td>${escapeHtml(e.object)}</td><td>${e.length_frames}</td><td>${e.duration_s === null || e.duration_s === undefined ? "—" : fmt(e.duration_s, 2) + " s"}</td>` +
-    `<td>${e.suggested_outcome || "—"}</td><td>${escapeHtml(e.task)}</td></tr>`).join("");
+    `<td>${e.suggested_outcome || "—"}</td><td>${escapeHtml(e.task)}</td>` +
+    `<td><button class="small" data-delete="${e.id}" title="move to the trash (Restore brings it back)">delete</button></td></tr>`).join("");
+  for (const b of body.querySelectorAll("button[data-delete]")) b.onclick = () => deleteEpisode(Number(b.dataset.delete));
+  const sel = $("trash-dataset");
+  const known = new Map(data.episodes.filter((e) => e.dataset_id !== null && !e.in_trash).map((e) => [e.dataset_id, e.dataset]));
+  const chosen = sel.value;
+  sel.innerHTML = [...known].map(([id, name]) => `<option value="${id}">${escapeHtml(name)} (#${id})</option>`).join("");
+  if (chosen && known.has(Number(chosen))) sel.value = chosen;
+  if (state.trashShown) loadTrash();
+}
+
+function deleteEpisode(id) {
+  return api("POST", `/episodes/${id}/delete`, { reason: "deleted from the console" }).then((r) => {
+    toast(r.removed_from_dataset ? `episode ${r.episode_index} moved to the trash` :
+      `episode ${r.episode_index} deleted: it leaves the dataset when the episode being recorded is saved`);
+    loadEpisodes();
+  }).catch(() => {});
+}
+
+async function loadTrash() {
+  const id = $("trash-dataset").value;
+  if (!id) return;
+  state.trashShown = true;
+  const data = await api("GET", `/datasets/${id}/trash`).catch(() => null);
+  if (!data) return;
+  $("trash-count").textContent = data.count ? `${data.count} deleted episode(s)` : "the trash is empty";
+  $("empty-trash").hidden = !(state.role === "admin" && data.count);
+  const body = $("trash-table").querySelector("tbody");
+  body.innerHTML = data.episodes.map((e) => `<tr data-trashed="${e.id}"><td>${e.deleted_from_index ?? "—"}</td><td>${e.mode}</td>` +
+    `<td>${e.length_frames}</td><td>${escapeHtml(e.task)}</td><td>${e.labels}</td><td>${e.pending ? "pending" : "in trash"}</td>` +
+    `<td><button class="small" data-restore="${e.id}">restore</button></td></tr>`).join("");
+  for (const b of body.querySelectorAll("button[data-restore]")) {
+    b.onclick = () => api("POST", `/episodes/${b.dataset.restore}/restore`).then((r) => {
+      toast(r.detail); loadEpisodes(); loadTrash();
+    }).catch(() => {});
+  }
+}
+
+function emptyTrash() {
+  const id = $("trash-dataset").value;
+  if (!id || !confirm("Delete every episode in this trash FOR GOOD? This cannot be undone.")) return;
+  return api("POST", `/datasets/${id}/purge`).then((r) => { toast(r.summary); loadTrash(); }).catch(() => {});
 }
 
 // --- 3D view (viser on its own loopback-only port, embedded in an iframe on demand) -----------------
@@ -523,6 +568,7 @@ function hideViewer() {
 async function init() {
   const st = await api("GET", "/status");
   $("user").textContent = `${st.user.name} (${st.user.role}${st.user.local ? ", local session" : ""})`;
+  state.role = st.user.role;
   $("object").innerHTML = st.objects.map((o) => `<option ${st.scene && st.scene.object === o ? "selected" : ""}>${o}</option>`).join("");
   if (st.scene) $("disturbance").checked = st.scene.disturbance;
   for (const b of document.querySelectorAll("#mode-switch button")) {
@@ -541,6 +587,9 @@ async function init() {
   $("scripted").onclick = () => api("POST", "/sim/scripted", { record: $("scripted-record").checked, task: $("task").value })
     .then(() => toast("scripted operator running")).catch(() => {});
   $("refresh-episodes").onclick = loadEpisodes;
+  $("refresh-trash").onclick = loadTrash;
+  $("trash-dataset").onchange = () => { if (state.trashShown) loadTrash(); };
+  $("empty-trash").onclick = emptyTrash;
   document.addEventListener("keydown", onKey);
   buildSliders(await api("GET", "/sim/leader"));
   loadEpisodes();
