@@ -9,8 +9,9 @@ so saving an episode only adds files and never rewrites a saved one.
 Sidecar (ignored by lerobot): ``meta/reflex_station.json`` (dataset-level: schema owner, enum code
 maps, camera timing links, encoder), ``meta/reflex_station/episodes/chunk-XXX/episode-XXXXXX.json``
 (one immutable record per episode: collection metadata and the recording report) and
-``meta/reflex_station/deleted.json`` (soft deletions, replaced atomically) and
-``meta/reflex_station/compactions.json`` (each purge's old → new episode map, ``storage.compact``).
+``meta/reflex_station/deleted.json`` (deletes still pending, replaced atomically) and
+``meta/reflex_station/compactions.json`` (each delete / restore / purge's episode map, ``storage.compact``).
+The trash lives beside the dataset folder, ``.<name>.trash/`` (``storage.trash``).
 Staging (never read by lerobot): ``.staging/episode-XXXXXX/``.
 """
 

@@ -1,9 +1,10 @@
 """Read datasets we (or lerobot) wrote: episodes with their metadata, frame rows, decoded video.
 
-Only committed episodes (``0..info.total_episodes-1``) are visible. Soft-deleted episodes are listed
-with ``deleted=True`` (filter with ``episodes(include_deleted=False)``); lerobot itself still sees
-them until a purge (``storage.compact``) removes them — before that, pass ``active_episode_indices()``
-as lerobot's ``episodes=`` / ``--dataset.episodes`` to skip them.
+Only committed episodes (``0..info.total_episodes-1``) are visible. A delete moves the episode to the
+trash (``storage.trash``), out of the files; one still pending (marked while an episode was being
+recorded) is listed with ``deleted=True`` (filter with ``episodes(include_deleted=False)``) and lerobot
+still sees it until the save after which it leaves — pass ``active_episode_indices()`` as lerobot's
+``episodes=`` / ``--dataset.episodes`` to skip it meanwhile.
 """
 
 from __future__ import annotations

@@ -329,10 +329,11 @@ class DatasetWriter:
         """Discard an unsaved episode (if any) and release the dataset."""
         if self._episode is not None:
             self.discard_episode()
-        if self._encoder_process is not None:
-            self._encoder_process.close()
-            self._encoder_process = None
-        self._release_lock()
+        with self._rebuild_lock:  # a delete / restore rebuild in another thread finishes first
+            if self._encoder_process is not None:
+                self._encoder_process.close()
+                self._encoder_process = None
+            self._release_lock()
 
     def __enter__(self) -> DatasetWriter:
         return self

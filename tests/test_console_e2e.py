@@ -344,3 +344,40 @@ def test_3d_view_loads_on_demand_and_the_page_stays_responsive(server_url: tuple
     assert with_view["round_trip_p95_ms"] < 5_000, figures
     assert with_view["round_trip_max_ms"] < 15_000, figures
     assert processes, "the 3D view's iframe should run in its own renderer process"
+
+
+def test_delete_trash_restore_and_empty_trash_from_the_console(server_url: tuple[str, NewCode]) -> None:
+    """The Episodes panel's delete button moves an episode to the Trash view; Restore brings it back;
+    Empty trash (the owner is an admin) deletes it for good after a confirmation."""
+    expect = playwright_api.expect
+    with playwright_api.sync_playwright() as pw:
+        browser = _launch(pw)
+        page = _open_console(browser, server_url)
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.evaluate("""async () => {
+            const post = (p, b) => fetch('/api' + p, {method: 'POST', credentials: 'same-origin',
+                headers: {'Content-Type': 'application/json'}, body: JSON.stringify(b || {})});
+            await post('/recording/start', {task: 'to be deleted'});
+            await new Promise((r) => setTimeout(r, 700));
+            await post('/recording/stop'); }""")
+        page.click("#refresh-episodes")
+        rows = page.locator("#episode-table tbody tr", has_text="to be deleted")
+        expect(rows).to_have_count(1, timeout=20_000)
+        rows.first.locator("button[data-delete]").click()
+        expect(rows).to_have_count(0, timeout=30_000)
+        page.click("#refresh-trash")
+        trashed = page.locator("#trash-table tbody tr", has_text="to be deleted")
+        expect(trashed).to_have_count(1, timeout=20_000)
+        expect(trashed.first).to_contain_text("in trash")
+        trashed.first.locator("button[data-restore]").click()
+        expect(rows).to_have_count(1, timeout=30_000)
+        expect(trashed).to_have_count(0, timeout=20_000)
+        rows.first.locator("button[data-delete]").click()
+        expect(trashed).to_have_count(1, timeout=30_000)
+        page.once("dialog", lambda d: d.accept())
+        page.click("#empty-trash")
+        expect(page.locator("#trash-count")).to_have_text("the trash is empty", timeout=30_000)
+        expect(rows).to_have_count(0)
+        browser.close()
+    assert not errors, errors
