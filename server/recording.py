@@ -128,9 +128,13 @@ class RecordingMixin:
 
             step_log = episode_log_name(rec["episode_index"])
         self._saving = {"episode_index": rec["episode_index"], "since_wall_s": self._wall()}
+        self._save_unindexed = True  # no trash rebuild may renumber episodes until this one is indexed
         try:
             report = self._writer.save_episode(
                 extra_metadata=None if step_log is None else {"step_log": step_log})
+        except BaseException:
+            self._save_unindexed = False
+            raise
         finally:
             self._saving = None
         if log_src is not None and step_log is not None:
@@ -159,6 +163,8 @@ class RecordingMixin:
         except Exception as exc:  # the episode is durable on disk; `reindex` can repair the index
             self._errors.append(f"indexing episode {rec['episode_index']} failed: {exc}")
             log.error("indexing episode %s failed: %s", rec["episode_index"], exc)
+        finally:
+            self._save_unindexed = False
         self._episodes_saved += 1
         self._last_episode = summary
         self._apply_pending_deletes_async()  # deletes that waited for this save
@@ -195,7 +201,9 @@ class RecordingMixin:
                 # The dataset on disk the row belongs to (a trashed row's own dataset row is the trash).
                 owner = live.get(root[: -len(TRASH_SUFFIX)] if in_trash else root)
                 item["in_trash"] = in_trash
-                item["dataset_id"] = None if "#purged-" in root or owner is None else owner[0]
+                gone = "#purged-" in root or owner is None
+                item["dataset_id"] = None if gone else owner[0]
+                item["dataset_name"] = None if gone else owner[1]
                 out.append(item)
             return out
 
@@ -238,6 +246,26 @@ class RecordingMixin:
                 return root[: -len(TRASH_SUFFIX)], ep.episode_index, ep.status, "trash"
             return root, ep.episode_index, ep.status, "dataset"
 
+    def _trash_guard(self) -> Any:
+        """Serializes delete / restore / purge and the after-save apply with their index sync, so no
+        request reads an episode index that a rebuild has just renumbered (not the runtime lock)."""
+        import threading
+
+        return self.__dict__.setdefault("_trash_lock", threading.RLock())
+
+    def _trash_ready(self) -> bool:
+        """The station's own check for a rebuild: not recording, and the last save is indexed."""
+        return self._recording is None and not getattr(self, "_save_unindexed", False)
+
+    def _synced_row(self, episode_id: int) -> tuple[str, int, str, str]:
+        """``_episode_row`` after the index has followed every change on disk (e.g. a CLI purge)."""
+        from storage.recovery import sync_index
+
+        root = self._episode_row(episode_id)[0]
+        if Path(root, "meta", "info.json").is_file():
+            sync_index(self._index, Path(root))
+        return self._episode_row(episode_id)
+
     def _own_writer(self, root: Any) -> Any:
         """The station's writer when it holds ``root`` (else None: open one for the call)."""
         with self._lock:
@@ -278,14 +306,15 @@ class RecordingMixin:
         from storage.index.models import EpisodeStatus
         from storage.recovery import sync_index
 
-        root, index, _status, where = self._episode_row(episode_id)
-        if where == "trash":
-            raise RuntimeConflict(f"episode {episode_id} is already in the trash")
-        removed = self._with_writer(root, lambda w: (w.mark_deleted(index, reason=reason),
-                                                     w.apply_pending_deletes())[1])
-        self._set_status(episode_id, EpisodeStatus.DELETED)
-        if removed:
-            sync_index(self._index, Path(root))
+        with self._trash_guard():
+            root, index, _status, where = self._synced_row(episode_id)
+            if where == "trash":
+                raise RuntimeConflict(f"episode {episode_id} is already in the trash")
+            self._with_writer(root, lambda w: w.mark_deleted(index, reason=reason))
+            self._set_status(episode_id, EpisodeStatus.DELETED)
+            removed = self._with_writer(root, lambda w: w.apply_pending_deletes(ready=self._trash_ready))
+            if removed:
+                sync_index(self._index, Path(root))
         return {"id": episode_id, "episode_index": index, "status": EpisodeStatus.DELETED.value,
                 "removed_from_dataset": bool(removed),
                 "detail": "moved to the trash: lerobot no longer loads it" if removed else
@@ -295,16 +324,19 @@ class RecordingMixin:
         from storage.index.models import EpisodeStatus
         from storage.recovery import sync_index
 
-        root, index, status, where = self._episode_row(episode_id)
-        if where == "dataset":
-            if status != EpisodeStatus.DELETED.value:
-                raise RuntimeConflict(f"episode {episode_id} is not deleted")
-            self._with_writer(root, lambda w: w.restore_episode(index))  # a pending delete: the mark only
-            self._set_status(episode_id, EpisodeStatus.ACTIVE)
-            return {"id": episode_id, "episode_index": index, "status": EpisodeStatus.ACTIVE.value,
-                    "restored_to_dataset": False, "detail": "the delete was still pending: mark cleared"}
-        new = self._with_writer(root, lambda w: w.restore_trashed(index))
-        sync_index(self._index, Path(root))
+        with self._trash_guard():
+            root, index, status, where = self._synced_row(episode_id)
+            if where == "dataset":
+                if status != EpisodeStatus.DELETED.value:
+                    raise RuntimeConflict(f"episode {episode_id} is not deleted")
+                self._with_writer(root, lambda w: w.restore_episode(index))  # pending: the mark only
+                self._set_status(episode_id, EpisodeStatus.ACTIVE)
+                return {"id": episode_id, "episode_index": index, "status": EpisodeStatus.ACTIVE.value,
+                        "restored_to_dataset": False, "detail": "the delete was still pending: mark cleared"}
+            if not self._trash_ready():
+                raise RuntimeConflict("an episode is being recorded or saved; restore after it is saved")
+            new = self._with_writer(root, lambda w: w.restore_trashed(index))
+            sync_index(self._index, Path(root))
         return {"id": episode_id, "episode_index": new, "status": EpisodeStatus.ACTIVE.value,
                 "restored_to_dataset": True, "detail": f"appended to the dataset as episode {new}"}
 
@@ -321,8 +353,9 @@ class RecordingMixin:
 
         def run() -> None:
             try:
-                if writer.apply_pending_deletes():
-                    sync_index(index, root)
+                with self._trash_guard():
+                    if writer.apply_pending_deletes(ready=self._trash_ready):
+                        sync_index(index, root)
             except Exception as exc:  # the marks stay; the next save or start-up applies them
                 self._errors.append(f"moving deleted episodes to the trash failed: {exc}")
                 log.error("moving deleted episodes of %s to the trash failed: %s", root, exc)
@@ -384,12 +417,13 @@ class RecordingMixin:
                 raise RuntimeConflict("a purge is already running")
             self._purging = True  # start_recording refuses meanwhile; teleop goes on (lock released)
         try:
-            report = self._with_writer(root, lambda w: w.purge_deleted())
+            with self._trash_guard():
+                report = self._with_writer(root, lambda w: w.purge_deleted())
+                if report.changed:
+                    sync_index(self._index, Path(root))
         finally:
             with self._lock:
                 self._purging = False
-        if report.changed:
-            sync_index(self._index, Path(root))
         return {"dataset_id": dataset_id, "purged": len(report.emptied),
                 "episodes": [{"task": e.task, "deleted_from_index": e.original_episode_index}
                              for e in report.emptied],

@@ -663,24 +663,32 @@ class DatasetWriter:
         self._lock_fd = fd  # the new tree's lock, taken before the swap
         old, self._encoder_process = self._encoder_process, None  # it holds the old tree's lock
         self._state = load_state(self.root)
+        if self._videos and self.video.own_process and old is not None:
+            with contextlib.suppress(Exception):  # a warm worker again, as at open (start_episode retries)
+                self._encoder_process = self._new_encoder_process()
         return old
 
-    def apply_pending_deletes(self, before_swap: Any = None) -> bool:
-        """Move every marked episode to the trash unless an episode is recording / staged; returns
-        whether no mark is left pending. The rebuild runs without the writer's lock (recording may
-        start meanwhile); the exchange happens only if nothing changed since, else it waits."""
+    def apply_pending_deletes(self, before_swap: Any = None,
+                              ready: Callable[[], bool] | None = None) -> bool:
+        """Move every marked episode to the trash unless an episode is recording / staged (or
+        ``ready()``, the owner's own check, says no); returns whether no mark is left pending. The
+        rebuild runs without the writer's lock (recording may start meanwhile); the exchange happens
+        only if nothing changed since, else the marks wait for the next call."""
         from storage.trash import pending_marks, prepare_trash
+
+        def busy() -> bool:
+            return self._busy_locked() or (ready is not None and not ready())
 
         with self._rebuild_lock:
             with self._lock:
-                if self._busy_locked():
+                if busy():
                     return not pending_marks(self.root, self._state, load_deleted(self.root))
                 state, marks = self._state, load_deleted(self.root)
             prepared = prepare_trash(self.root, state, marks, self._wall)
             if prepared is None:
                 return True
             with self._lock:
-                if (self._busy_locked() or load_deleted(self.root) != marks
+                if (busy() or load_deleted(self.root) != marks
                         or load_state(self.root).total_episodes != state.total_episodes):
                     prepared.abandon()
                     return False

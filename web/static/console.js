@@ -25,7 +25,7 @@ const state = {
   lastSampleAt: 0,              // performance.now() of the newest telemetry sample
   stopping: null,               // {episode, since} while this page's Stop & save is in flight
   trashShown: false,            // the Trash view was opened (it refreshes with the episode list)
-  role: null,                   // the signed-in user's role (Empty trash is for admins)
+  roles: [],                    // the signed-in user's roles (Empty trash is for admins)
 };
 
 function toast(msg, err) {
@@ -429,7 +429,7 @@ async function loadEpisodes() {
     `<td><button class="small" data-delete="${e.id}" title="move to the trash (Restore brings it back)">delete</button></td></tr>`).join("");
   for (const b of body.querySelectorAll("button[data-delete]")) b.onclick = () => deleteEpisode(Number(b.dataset.delete));
   const sel = $("trash-dataset");
-  const known = new Map(data.episodes.filter((e) => e.dataset_id !== null && !e.in_trash).map((e) => [e.dataset_id, e.dataset]));
+  const known = new Map(data.episodes.filter((e) => e.dataset_id !== null).map((e) => [e.dataset_id, e.dataset_name]));
   const chosen = sel.value;
   sel.innerHTML = [...known].map(([id, name]) => `<option value="${id}">${escapeHtml(name)} (#${id})</option>`).join("");
   if (chosen && known.has(Number(chosen))) sel.value = chosen;
@@ -451,7 +451,7 @@ async function loadTrash() {
   const data = await api("GET", `/datasets/${id}/trash`).catch(() => null);
   if (!data) return;
   $("trash-count").textContent = data.count ? `${data.count} deleted episode(s)` : "the trash is empty";
-  $("empty-trash").hidden = !(state.role === "admin" && data.count);
+  $("empty-trash").hidden = !(state.roles.includes("admin") && data.count);
   const body = $("trash-table").querySelector("tbody");
   body.innerHTML = data.episodes.map((e) => `<tr data-trashed="${e.id}"><td>${e.deleted_from_index ?? "—"}</td><td>${e.mode}</td>` +
     `<td>${e.length_frames}</td><td>${escapeHtml(e.task)}</td><td>${e.labels}</td><td>${e.pending ? "pending" : "in trash"}</td>` +
@@ -568,7 +568,7 @@ function hideViewer() {
 async function init() {
   const st = await api("GET", "/status");
   $("user").textContent = `${st.user.name} (${st.user.role}${st.user.local ? ", local session" : ""})`;
-  state.role = st.user.role;
+  state.roles = st.user.roles || [st.user.role];
   $("object").innerHTML = st.objects.map((o) => `<option ${st.scene && st.scene.object === o ? "selected" : ""}>${o}</option>`).join("");
   if (st.scene) $("disturbance").checked = st.scene.disturbance;
   for (const b of document.querySelectorAll("#mode-switch button")) {
