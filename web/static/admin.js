@@ -167,6 +167,48 @@ for (const [id, action] of [["lock", "lock"], ["unlock", "unlock"]]) {
   });
 }
 
+// --- delete, trash, restore, purge ----------------------------------------------------------------------
+
+$("delete-episode").addEventListener("click", async () => {
+  if (!st.detail) return;
+  try {
+    const r = await api("POST", "/episodes/" + st.detail.id + "/delete", { reason: "deleted from label administration" });
+    toast(r.detail);
+    await refresh();
+    await refreshTrash();
+  } catch (e) { toast(e.message, true); }
+});
+
+async function refreshTrash() {
+  const id = $("dataset").value;
+  const body = $("trash-table").querySelector("tbody");
+  body.innerHTML = "";
+  $("empty-trash").hidden = true;
+  if (!id) { $("trash-count").textContent = "pick a dataset"; return; }
+  const data = await api("GET", "/datasets/" + id + "/trash");
+  $("trash-count").textContent = data.count ? data.count + " deleted episode(s)" : "the trash is empty";
+  $("empty-trash").hidden = !data.count;
+  for (const e of data.episodes) {
+    const b = document.createElement("button");
+    b.className = "small"; b.textContent = "Restore"; b.dataset.restore = String(e.id);
+    b.addEventListener("click", async () => {
+      try { toast((await api("POST", "/episodes/" + e.id + "/restore")).detail); await refresh(); await refreshTrash(); }
+      catch (err) { toast(err.message, true); }
+    });
+    const action = document.createElement("td"); action.append(b);
+    body.append(row([td(String(e.id)), td(e.deleted_from_index === null ? "—" : String(e.deleted_from_index)), td(e.mode),
+      td(String(e.length_frames)), td(e.task), td(String(e.labels)), td(e.pending ? "pending" : "in trash"), action]));
+  }
+}
+
+$("refresh-trash").addEventListener("click", () => refreshTrash().catch((e) => toast(e.message, true)));
+$("empty-trash").addEventListener("click", async () => {
+  const id = $("dataset").value;
+  if (!id || !confirm("Delete every episode in this trash FOR GOOD? This cannot be undone.")) return;
+  try { toast((await api("POST", "/datasets/" + id + "/purge")).summary); await refreshTrash(); await start(); }
+  catch (e) { toast(e.message, true); }
+});
+
 // --- screening and selections -------------------------------------------------------------------------------
 
 function syncScreenForm() {
