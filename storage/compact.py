@@ -201,9 +201,13 @@ def _link(src: Path, dst: Path) -> None:
 
 
 def _fsync_tree(top: Path) -> None:
+    """fsync every new file and every directory; a hard link (st_nlink > 1) is an inode of the live
+    dataset, durable since its save, so only its new directory entry needs the directory fsync."""
     for dirpath, _dirs, files in os.walk(top):
         for name in files:
-            fsync_file(Path(dirpath) / name)
+            path = Path(dirpath) / name
+            if os.stat(path).st_nlink <= 1:
+                fsync_file(path)
         fsync_dir(Path(dirpath))
 
 
@@ -264,11 +268,14 @@ def _rewrite_episodes_meta(root: Path, tmp: Path, total: int, new_of: dict[int, 
         done.add(rel)
         table = pq.read_table(path)
         out = []
+        unchanged = True
         for row in table.to_pylist():
             old = int(row["episode_index"])
             if old >= total or old not in new_of:
+                unchanged = False
                 continue  # purged, or an uncommitted leftover
             new, start, n = new_of[old], new_from[old], int(row["length"])
+            unchanged &= new == old and start == int(row["dataset_from_index"])
             row["episode_index"] = new
             row["dataset_from_index"] = start
             row["dataset_to_index"] = start + n
@@ -278,7 +285,9 @@ def _rewrite_episodes_meta(root: Path, tmp: Path, total: int, new_of: dict[int, 
                     if col in row:
                         row[col] = np.asarray(value).tolist()
             out.append(row)
-        if out:
+        if out and unchanged:
+            _link(path, tmp / rel)  # an episode before the first removed one: nothing to rewrite
+        elif out:
             dst = tmp / rel
             dst.parent.mkdir(parents=True, exist_ok=True)
             pq.write_table(pa.Table.from_pylist(out, schema=table.schema), dst, **PARQUET_OPTIONS)
