@@ -79,7 +79,8 @@ def sync_index(index: Any, root: Path) -> bool:
     source = reader_source(root)
     index.run(lambda session: reindex(session, root, source))
     if behind:
-        log.warning("the index followed a purge of %s (labels moved with their episodes)", root)
+        log.warning("the index followed a delete, restore or purge of %s (labels stay with their episodes)",
+                    root)
     else:
         log.warning("indexed %d episode(s) of %s that the index lacked", on_disk - indexed, root)
     return True
