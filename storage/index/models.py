@@ -61,7 +61,7 @@ class Outcome(StrEnum):
 
 class EpisodeStatus(StrEnum):
     ACTIVE = "active"
-    DELETED = "deleted"  # soft-deleted in the dataset (reversible there)
+    DELETED = "deleted"  # in the dataset's trash, or a delete still pending (restorable; storage.trash)
     MISSING = "missing"  # no longer on disk at the last reindex; its labels are kept
 
 

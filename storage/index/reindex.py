@@ -4,7 +4,7 @@
 rebuilds all rows of one dataset from an ``EpisodeSource``. Episodes are matched by
 (dataset, episode_index); rows are updated in place, never deleted, so labels and their audit keep
 pointing at them. An episode that vanished from disk is marked ``missing`` (it comes back to
-``active`` if it reappears), one soft-deleted in the dataset is ``deleted``.
+``active`` if it reappears), one whose delete is still pending (``storage.trash``) is ``deleted``.
 
 The dataset is read completely before the database is written, so the index's write lock is held
 only for the short write, not while F_n,min traces are read from disk.
