@@ -145,14 +145,15 @@ def _lock(path: Path) -> int:
 
 
 def swap_in(root: Path, tmp: Path, before_swap: Callable[[Path], None] | None = None) -> int:
-    """Make the finished tree ``tmp`` the live ``root`` in one atomic exchange; returns the lock fd of
-    the new tree (taken before the exchange, so the dataset is never unlocked), which the caller
-    keeps (a writer) or closes. Until the exchange ``root`` is untouched; on any failure before it the
-    copy is removed and the error raised. ``before_swap(tmp)`` is a test hook (kill there)."""
+    """Make the finished, fsync'd (``fsync_tree``) tree ``tmp`` the live ``root`` in one atomic
+    exchange; returns the lock fd of the new tree (taken before the exchange, so the dataset is never
+    unlocked), which the caller keeps (a writer) or closes. Until the exchange ``root`` is untouched;
+    on any failure before it the copy is removed and the error raised. Quick (no file I/O but the
+    lock and one directory fsync), so a writer may hold its lock over it. ``before_swap(tmp)`` is a
+    test hook (kill there). ``tmp`` then holds the old tree: ``discard_old`` removes it."""
     new_fd: int | None = None
     try:
         new_fd = _lock(tmp / layout.LOCK_PATH)
-        _fsync_tree(tmp)
         if before_swap is not None:
             before_swap(tmp)
         exchange_dirs(root, tmp)  # the commit point
@@ -163,11 +164,15 @@ def swap_in(root: Path, tmp: Path, before_swap: Callable[[Path], None] | None = 
         raise
     with contextlib.suppress(OSError):
         fsync_dir(root.parent)
+    return new_fd
+
+
+def discard_old(root: Path, tmp: Path) -> None:
+    """Remove the old tree an exchange left at ``tmp`` (after a kill: ``remove_leftovers``)."""
     old = root.parent / f".{root.name}{OLD_SUFFIX}"
     with contextlib.suppress(OSError):
         os.rename(tmp, old)
     shutil.rmtree(old, ignore_errors=True)
-    return new_fd
 
 
 def build_without(root: Path, tmp: Path, state: Any, removed: list[int]) -> tuple[dict[int, int], int]:
@@ -200,7 +205,7 @@ def _link(src: Path, dst: Path) -> None:
     os.link(src, dst)
 
 
-def _fsync_tree(top: Path) -> None:
+def fsync_tree(top: Path) -> None:
     """fsync every new file and every directory; a hard link (st_nlink > 1) is an inode of the live
     dataset, durable since its save, so only its new directory entry needs the directory fsync."""
     for dirpath, _dirs, files in os.walk(top):

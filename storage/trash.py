@@ -32,7 +32,7 @@ import shutil
 import time
 import uuid
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -137,27 +137,37 @@ def remove_trash_leftovers(root: Path) -> list[Path]:
 
 @dataclass
 class Prepared:
-    """A finished new tree (``tmp``) waiting for its exchange with ``root``."""
+    """A finished, fsync'd new tree (``tmp``) waiting for its exchange with ``root``; ``state`` is its
+    state as it will read once live (loaded beforehand, so the exchange itself is quick)."""
 
     root: Path
     tmp: Path
     compaction: Compaction
     new_bundles: list[Path] = field(default_factory=list)  # garbage unless the exchange happens
+    state: DatasetState | None = None
 
     def abandon(self) -> None:
         shutil.rmtree(self.tmp, ignore_errors=True)
         for b in self.new_bundles:
             shutil.rmtree(b, ignore_errors=True)
 
+    def seal(self) -> None:
+        """fsync the new tree and load its state (before any lock is taken for the exchange)."""
+        compact.fsync_tree(self.tmp)
+        self.state = replace(load_state(self.tmp), root=self.root)
+
     def commit(self, before_swap: Callable[[Path], None] | None = None) -> int:
-        """Exchange; returns the new tree's lock fd (see ``compact.swap_in``)."""
+        """Exchange (quick); returns the new tree's lock fd (see ``compact.swap_in``); ``finish`` after."""
         try:
-            fd = compact.swap_in(self.root, self.tmp, before_swap)
+            return compact.swap_in(self.root, self.tmp, before_swap)
         except BaseException:
             self.abandon()
             raise
-        remove_trash_leftovers(self.root)  # a restored episode's bundle
-        return fd
+
+    def finish(self) -> None:
+        """After the exchange: remove the old tree and a restored episode's bundle (slow: no lock)."""
+        compact.discard_old(self.root, self.tmp)
+        remove_trash_leftovers(self.root)
 
 
 def _check_clean(root: Path, state: DatasetState) -> None:
@@ -202,7 +212,7 @@ def _write_bundle(root: Path, state: DatasetState, old: int, slot: int, mark: Ma
                           float(mark.get("deleted_wall_s", now_s)), str(mark.get("reason", "")), now_s,
                           compaction_id)
     (d / MANIFEST).write_bytes(dumps_json(item.to_json()))
-    compact._fsync_tree(d)
+    compact.fsync_tree(d)
     fsync_dir(d.parent)
     with contextlib.suppress(OSError):
         fsync_dir(d.parent.parent)
@@ -240,6 +250,7 @@ def prepare_trash(root: Path, state: DatasetState, marks: Mapping[int, Mapping[s
                                          bundles=bundles)
         compact.append_compaction(tmp, root, prepared.compaction)
         compact._write(tmp / layout.DELETED_PATH, dumps_json({"deleted": {}}))
+        prepared.seal()
     except OSError as exc:
         prepared.abandon()
         raise storage_error(exc, f"moving episodes {removed} of {root} to the trash") from exc
@@ -329,18 +340,22 @@ def prepare_restore(root: Path, state: DatasetState, slot: int,
         c = Compaction(uuid.uuid4().hex, now_s, (), {}, new, new + 1, start, start + n, kind="restore",
                        restored=(slot, new))
         compact.append_compaction(tmp, root, c)
+        prepared = Prepared(root, tmp, c)
+        prepared.seal()
     except OSError as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         raise storage_error(exc, f"restoring trash slot {slot} of {root}") from exc
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return Prepared(root, tmp, c)
+    return prepared
 
 
-def empty_trash(root: Path, wall_clock: Callable[[], float] = time.time) -> tuple[list[TrashedEpisode],
-                                                                                  Compaction | None]:
-    """Delete every trashed episode for good (the caller holds the lock); returns what was emptied."""
+def empty_trash(root: Path, wall_clock: Callable[[], float] = time.time, *, sweep: bool = True
+                ) -> tuple[list[TrashedEpisode], Compaction | None]:
+    """Delete every trashed episode for good (the caller holds the lock); returns what was emptied.
+    ``sweep=False``: the bundles' files are left to the caller's ``remove_trash_leftovers`` (they are
+    already out of the trash; a writer runs it after releasing its lock)."""
     root = Path(root)
     items = list_trash(root)
     if not items:
@@ -355,7 +370,8 @@ def empty_trash(root: Path, wall_clock: Callable[[], float] = time.time) -> tupl
         replace_json_atomic(root / compact.COMPACTIONS_PATH, {"compactions": history})  # the commit point
     except OSError as exc:
         raise storage_error(exc, f"emptying the trash of {root}") from exc
-    remove_trash_leftovers(root)
+    if sweep:
+        remove_trash_leftovers(root)
     return items, c
 
 
@@ -400,6 +416,7 @@ def apply_deletes(root: Path, *, wall_clock: Callable[[], float] = time.time,
             remove_trash_leftovers(root)
             return None
         os.close(prepared.commit(before_swap))
+        prepared.finish()
         return prepared.compaction
     return _locked(root, run)
 
@@ -411,6 +428,7 @@ def restore(root: Path, slot: int, *, wall_clock: Callable[[], float] = time.tim
     def run() -> Compaction:
         prepared = prepare_restore(root, load_state(root), slot, wall_clock)
         os.close(prepared.commit(before_swap))
+        prepared.finish()
         return prepared.compaction
     return _locked(root, run)
 
@@ -426,6 +444,7 @@ def purge(root: Path, *, wall_clock: Callable[[], float] = time.time) -> PurgeRe
         prepared = prepare_trash(root, load_state(root), load_deleted(root), wall_clock)
         if prepared is not None:
             os.close(prepared.commit())
+            prepared.finish()
         items, c = empty_trash(root, wall_clock)
         return PurgeReport(root, None if prepared is None else prepared.compaction, tuple(items), c)
     return _locked(root, run)

@@ -36,7 +36,7 @@ import numpy as np
 from storage import layout, tables
 from storage.atomic import dumps_json, make_dirs, replace_json_atomic, sync_new_dirs
 from storage.commit import EpisodeBundle, apply_commit, prepare_commit
-from storage.dataset import DatasetState, info_dict, load_state, read_json
+from storage.dataset import DatasetState, info_dict, load_info, load_state, read_json
 from storage.encoder_process import EncoderProcess, ProcessStreamEncoder
 from storage.errors import (
     DatasetError,
@@ -658,11 +658,12 @@ class DatasetWriter:
         return self.apply_pending_deletes()
 
     def _swap_locked(self, prepared: Any, before_swap: Any) -> Any:
+        """The exchange, under the writer's lock: quick (the tree is fsync'd and its state loaded)."""
         fd = prepared.commit(before_swap)
         self._release_lock()
         self._lock_fd = fd  # the new tree's lock, taken before the swap
         old, self._encoder_process = self._encoder_process, None  # it holds the old tree's lock
-        self._state = load_state(self.root)
+        self._state = prepared.state
         if self._videos and self.video.own_process and old is not None:
             with contextlib.suppress(Exception):  # a warm worker again, as at open (start_episode retries)
                 self._encoder_process = self._new_encoder_process()
@@ -689,10 +690,11 @@ class DatasetWriter:
                 return True
             with self._lock:
                 if (busy() or load_deleted(self.root) != marks
-                        or load_state(self.root).total_episodes != state.total_episodes):
+                        or load_info(self.root)["total_episodes"] != state.total_episodes):
                     prepared.abandon()
                     return False
                 old = self._swap_locked(prepared, before_swap)
+            prepared.finish()
         if old is not None:
             old.close()
         return True
@@ -720,10 +722,11 @@ class DatasetWriter:
                 state = self._state
             prepared = prepare_restore(self.root, state, slot, self._wall)
             with self._lock:
-                if self._busy_locked() or load_state(self.root).total_episodes != state.total_episodes:
+                if self._busy_locked() or load_info(self.root)["total_episodes"] != state.total_episodes:
                     prepared.abandon()
                     raise busy
                 old = self._swap_locked(prepared, before_swap)
+            prepared.finish()
         if old is not None:
             old.close()
         return state.total_episodes
@@ -736,7 +739,7 @@ class DatasetWriter:
     def purge_deleted(self) -> Any:
         """Empty the trash for good, pending deletes first (``storage.trash.PurgeReport``); refused
         while an episode is being recorded."""
-        from storage.trash import PurgeReport, empty_trash, load_compactions
+        from storage.trash import PurgeReport, empty_trash, load_compactions, remove_trash_leftovers
 
         with self._rebuild_lock, self._lock:
             if self._episode is not None:
@@ -745,10 +748,12 @@ class DatasetWriter:
             before = len(load_compactions(self.root))
         if not self.apply_pending_deletes():
             raise DatasetError("an episode is being recorded; purge after it is saved or discarded")
-        with self._rebuild_lock, self._lock:
-            history = load_compactions(self.root)
-            trashed = next((c for c in history[before:] if c.kind == "trash"), None)
-            items, c = empty_trash(self.root, self._wall)
+        with self._rebuild_lock:
+            with self._lock:
+                history = load_compactions(self.root)
+                trashed = next((c for c in history[before:] if c.kind == "trash"), None)
+                items, c = empty_trash(self.root, self._wall, sweep=False)
+            remove_trash_leftovers(self.root)  # the files, after the lock
         return PurgeReport(self.root, trashed, tuple(items), c)
 
 
