@@ -312,7 +312,9 @@ class RecordingMixin:
                 raise RuntimeConflict(f"episode {episode_id} is already in the trash")
             self._with_writer(root, lambda w: w.mark_deleted(index, reason=reason))
             self._set_status(episode_id, EpisodeStatus.DELETED)
-            removed = self._with_writer(root, lambda w: w.apply_pending_deletes(ready=self._trash_ready))
+            own = self._own_writer(root) is not None  # (another dataset: no station save to wait for)
+            removed = self._with_writer(root, lambda w: w.apply_pending_deletes(
+                ready=self._trash_ready if own else None))
             if removed:
                 sync_index(self._index, Path(root))
         return {"id": episode_id, "episode_index": index, "status": EpisodeStatus.DELETED.value,
@@ -333,7 +335,7 @@ class RecordingMixin:
                 self._set_status(episode_id, EpisodeStatus.ACTIVE)
                 return {"id": episode_id, "episode_index": index, "status": EpisodeStatus.ACTIVE.value,
                         "restored_to_dataset": False, "detail": "the delete was still pending: mark cleared"}
-            if not self._trash_ready():
+            if self._own_writer(root) is not None and not self._trash_ready():
                 raise RuntimeConflict("an episode is being recorded or saved; restore after it is saved")
             new = self._with_writer(root, lambda w: w.restore_trashed(index))
             sync_index(self._index, Path(root))
