@@ -44,7 +44,7 @@ from experiment.metrics import (
 from experiment.plan import Condition, ExperimentPlan, Labeling, Variant
 from experiment.report import ReportInput, TrialRecord, write_report
 from experiment.rollouts import hold_opening_mm, regime_of_episode, stable_hold_fn_min
-from experiment.simulated_panel import PanelErrorModel, label_episodes
+from experiment.simulated_panel import PanelErrorModel, adjudicate_ties, label_episodes
 from storage.index.db import IndexDB
 from storage.index.models import Dataset, Episode, Outcome
 from storage.index.schema import open_index
@@ -256,6 +256,7 @@ class Experiment:
             ids = [i for d in datasets for i in self._dataset_episode_ids(s, d)]
             if self.plan.label.panel is Labeling.SIMULATED:
                 label_episodes(s, ids, seed=self.plan.label.panel_seed, model=self._panel())
+                adjudicate_ties(s, ids)  # a human panel's ties wait for an admin on /admin
             consensus = episode_consensus(s, episode_ids=ids)
             unresolved = [i for i in ids if i not in consensus or not consensus[i].resolved]
         if unresolved:

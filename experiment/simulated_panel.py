@@ -13,6 +13,12 @@ flipped with probability ``p_deformation_flip``. With the defaults (0.1 each) a 
 is wrong with probability ≈ 0.0086 (three or more confusions), so the consensus mostly follows the
 simulator, while the per-rater noise still exercises ties, adjudication and Fleiss' κ.
 
+Ties (e.g. 2 stable / 2 drop / 1 loose for a loose episode; 3 in 480 episodes of one default run)
+have no majority, and a human panel's admin would adjudicate them on /admin. For an unattended run
+``adjudicate_ties`` stands in for that admin: ``simulated-adjudicator`` (an admin) rules each tie for
+the simulator's suggested outcome and deformation, with a reason that says so. It touches only
+episodes whose complete votes are tied.
+
 Votes are a pure function of (panel seed, episode id, annotator number): re-running a step writes
 the same labels.
 """
@@ -35,6 +41,7 @@ _ADJACENT: dict[Outcome, tuple[Outcome, ...]] = {
     Outcome.DROP: (Outcome.LOOSE,),
 }
 NAME_PREFIX = "simulated-annotator-"
+ADJUDICATOR = "simulated-adjudicator"
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,3 +108,23 @@ def label_episodes(session: Session, episode_ids: Sequence[int], *, seed: int,
                       note=model.note())
             written += 1
     return written
+
+
+def adjudicate_ties(session: Session, episode_ids: Sequence[int]) -> list[int]:
+    """Rule every tied episode for its suggested outcome as ``simulated-adjudicator``; returns their ids."""
+    from storage.consensus import ConsensusStatus
+    from storage.outcomes import adjudicate, episode_consensus
+
+    consensus = episode_consensus(session, episode_ids=list(episode_ids))
+    tied = sorted(i for i, c in consensus.items() if c.status is ConsensusStatus.NEEDS_ADJUDICATION)
+    if not tied:
+        return []
+    admin = ensure_annotator(session, ADJUDICATOR, AnnotatorRole.ADMIN).id
+    rows = session.execute(select(Episode.id, Episode.suggested_outcome, Episode.suggested_deformation)
+                           .where(Episode.id.in_(tied))).all()
+    for row in rows:
+        if row.suggested_outcome is None:
+            raise ValueError(f"episode {row.id} has no suggested outcome to adjudicate a tie with")
+        adjudicate(session, row.id, admin, row.suggested_outcome, deformation=bool(row.suggested_deformation),
+                   reason="simulated adjudication: the tie is ruled for the simulator's suggested outcome")
+    return tied

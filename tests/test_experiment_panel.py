@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from experiment.simulated_panel import NAME_PREFIX, PanelErrorModel, label_episodes, simulated_votes
+from experiment.simulated_panel import (
+    ADJUDICATOR,
+    NAME_PREFIX,
+    PanelErrorModel,
+    adjudicate_ties,
+    label_episodes,
+    simulated_votes,
+)
 from storage.index.models import Annotator, Label, Outcome
 from storage.index.reindex import DatasetInfo, EpisodeRecord, ensure_dataset, index_episode
 from storage.index.schema import open_index
@@ -73,5 +80,40 @@ def test_labels_written_to_the_index_are_marked_simulated(tmp_path: Path) -> Non
             assert consensus == [Outcome.STABLE, Outcome.DROP]
             with pytest.raises(ValueError, match="no episodes"):
                 label_episodes(s, [424242], seed=0)
+    finally:
+        db.close()
+
+
+def test_ties_are_ruled_for_the_suggestion_by_a_simulated_adjudicator(tmp_path: Path) -> None:
+    from storage.consensus import ConsensusStatus
+    from storage.index.models import AnnotatorRole
+    from storage.index.repo import ensure_annotator, set_label
+    from storage.outcomes import adjudications_of
+
+    db = open_index(f"sqlite:///{tmp_path / 'index.sqlite'}")
+    try:
+        with db.transaction() as s:
+            ds = ensure_dataset(s, tmp_path / "ds", DatasetInfo("sim", 30.0, {}, "v3.0"), now=T0)
+            for i in range(2):
+                index_episode(s, ds, EpisodeRecord(
+                    index=i, length=3, fps=30.0, task="grasp", fn_min=np.zeros(3),
+                    metadata={"mode": "reflex", "suggested_outcome": "loose",
+                              "suggested_deformation": True}), now=T0)
+            tied, decided = (e.id for e in ds.episodes)
+            raters = [ensure_annotator(s, f"{NAME_PREFIX}{k}", AnnotatorRole.ANNOTATOR).id for k in range(1, 6)]
+            for rater, vote in zip(raters, ["stable", "stable", "drop", "drop", "loose"], strict=True):
+                set_label(s, tied, rater, Outcome(vote))  # 2 / 2 / 1: no majority
+            for rater in raters:
+                set_label(s, decided, rater, Outcome.DROP)
+            assert episode_consensus(s, episode_ids=[tied])[tied].status is ConsensusStatus.NEEDS_ADJUDICATION
+            assert adjudicate_ties(s, [tied, decided]) == [tied]
+            assert adjudicate_ties(s, [tied, decided]) == []  # a rerun changes nothing
+        with db.session() as s:
+            by_id = episode_consensus(s, episode_ids=[tied, decided])
+            assert by_id[tied].status is ConsensusStatus.ADJUDICATED and by_id[tied].label is Outcome.LOOSE
+            assert by_id[decided].label is Outcome.DROP and not adjudications_of(s, decided)
+            (ruling,) = adjudications_of(s, tied)
+            assert ruling.deformation is True and ruling.reason.startswith("simulated adjudication")
+            assert s.get(Annotator, ruling.admin_id).name == ADJUDICATOR
     finally:
         db.close()
