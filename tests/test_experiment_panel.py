@@ -100,7 +100,8 @@ def test_ties_are_ruled_for_the_suggestion_by_a_simulated_adjudicator(tmp_path: 
                     metadata={"mode": "reflex", "suggested_outcome": "loose",
                               "suggested_deformation": True}), now=T0)
             tied, decided = (e.id for e in ds.episodes)
-            raters = [ensure_annotator(s, f"{NAME_PREFIX}{k}", AnnotatorRole.ANNOTATOR).id for k in range(1, 6)]
+            raters = [ensure_annotator(s, f"{NAME_PREFIX}{k}", AnnotatorRole.ANNOTATOR).id
+                      for k in range(1, 6)]
             for rater, vote in zip(raters, ["stable", "stable", "drop", "drop", "loose"], strict=True):
                 set_label(s, tied, rater, Outcome(vote))  # 2 / 2 / 1: no majority
             for rater in raters:
