@@ -45,6 +45,22 @@ def _settled_opening_mm(client: TestClient, timeout_s: float = 5.0) -> float:
         last = now
 
 
+def _record_then_stop_in_background(client: TestClient, task: str):  # type: ignore[no-untyped-def]
+    """Record a few frames, then POST stop on a thread; (episode index, the stop's JSON, the thread)."""
+    import threading
+
+    assert client.post("/api/recording/start", json={"task": task}).status_code == 200
+    deadline = time.monotonic() + 10
+    while _status(client)["recording"]["frames"] < 3:
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    index = _status(client)["recording"]["episode_index"]
+    result: dict = {}
+    stopper = threading.Thread(target=lambda: result.update(client.post("/api/recording/stop").json()))
+    stopper.start()
+    return index, result, stopper
+
+
 @pytest.fixture
 def estopped(client: TestClient):
     assert client.post("/api/session/arm").status_code == 200
@@ -201,7 +217,6 @@ def test_real_time_factor_and_recording_clocks(client: TestClient) -> None:
 
 
 def test_status_and_telemetry_show_saving_while_an_episode_is_written(client: TestClient) -> None:
-    import threading
 
     rt = client.app.state.runtime
     writer = rt._writer
@@ -213,15 +228,7 @@ def test_status_and_telemetry_show_saving_while_an_episode_is_written(client: Te
 
     writer.save_episode = slow_save
     try:
-        assert client.post("/api/recording/start", json={"task": "slow save"}).status_code == 200
-        deadline = time.monotonic() + 10
-        while _status(client)["recording"]["frames"] < 3:
-            assert time.monotonic() < deadline
-            time.sleep(0.1)
-        index = _status(client)["recording"]["episode_index"]
-        result: dict = {}
-        stopper = threading.Thread(target=lambda: result.update(client.post("/api/recording/stop").json()))
-        stopper.start()
+        index, result, stopper = _record_then_stop_in_background(client, "slow save")
         time.sleep(0.5)
         t0 = time.monotonic()
         status = _status(client)
@@ -253,15 +260,7 @@ def test_teleoperation_and_requests_go_on_while_an_episode_is_saved(client: Test
 
     writer.save_episode = held_save
     try:
-        assert client.post("/api/recording/start", json={"task": "held save"}).status_code == 200
-        deadline = time.monotonic() + 10
-        while _status(client)["recording"]["frames"] < 3:
-            assert time.monotonic() < deadline
-            time.sleep(0.1)
-        index = _status(client)["recording"]["episode_index"]
-        result: dict = {}
-        stopper = threading.Thread(target=lambda: result.update(client.post("/api/recording/stop").json()))
-        stopper.start()
+        index, result, stopper = _record_then_stop_in_background(client, "held save")
         assert entered.wait(10.0)
         ticks_at = rt._clock_samples[-1][0]
         assert client.post("/api/session/arm").status_code == 200
