@@ -155,6 +155,9 @@ class StationRuntime(RecordingMixin):
             )
             self._teleop_thread.start()
             self._started = True
+            # Cached from the start: a status call while a state change holds the lock (an arm
+            # blocked on the follower) answers from the cache, so it never waits for that change.
+            self._last_session = self._snapshot()
 
     def stop(self) -> None:
         """Save or discard the open episode (``on_stop``), open the gripper, close devices and storage."""

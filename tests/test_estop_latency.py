@@ -102,3 +102,29 @@ def test_a_stop_during_arming_wins(station) -> None:  # type: ignore[no-untyped-
     assert status["estopped"] is True and status["armed"] is False
     assert client.post("/api/session/arm").status_code == 200  # an explicit re-arm still clears it
     assert client.get("/api/status").json()["estopped"] is False
+
+
+def test_status_answers_at_once_while_a_state_change_holds_the_lock(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # No status was ever asked for and no telemetry has sampled: the snapshot cached at start answers.
+    runtime = StationRuntime(RuntimeConfig(data_dir=tmp_path))
+    runtime.start()
+    try:
+        held, release = threading.Event(), threading.Event()
+
+        def hold() -> None:
+            with runtime._lock:
+                held.set()
+                release.wait(BLOCK_S)
+
+        holder = threading.Thread(target=hold, daemon=True)
+        holder.start()
+        assert held.wait(10.0)
+        thread, out = _in_thread(runtime.session_state)
+        thread.join(BLOCK_S / 2)
+        assert not thread.is_alive(), "session_state waited for the lock"
+        assert out[0]["busy"] is True and out[0]["running"] is True
+        release.set()
+        holder.join(BLOCK_S)
+    finally:
+        release.set()
+        runtime.stop()
