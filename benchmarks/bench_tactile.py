@@ -20,6 +20,9 @@ of |estimate - truth| in px, and the gain = projection of the estimate on the tr
 events on the moving-contact sequence (smooth shear: every event is a false alarm) and on the same
 sequence with three stick-slip jumps of the shear (events at the jumps are hits).
 
+A shear-range table follows: each pipeline's accuracy with the sequences' shear multiplied by
+``--shear-scales`` (2, 3, 4: up to 10 px of total shear at 320x240), the range a pipeline still tracks.
+
 Targets (issue #19): two 320x240 sensors <= 2 ms median per step, Farneback in the same run >= 8x
 slower, 640x480 <= 6 ms; shear error and slip events not worse than before. Absolute milliseconds
 depend on the machine and its load (a shared 2-core VM varies several-fold): read the ratios to the
@@ -57,6 +60,16 @@ ms (320x240) and 2.30-3.04 ms (640x480). In an interleaved A/B with the previous
 the contact region computed for free (timed: the shear part alone), Farneback would be 7.2-9.7x, so a
 cheaper (e.g. reduced-scale) contact region cannot meet 8x on its own; the LK flow and the high-pass
 (about half of the step) would have to get cheaper too, which changes shear. Not done.
+After LK starts from the previous frame's shear with one pyramid level (was two from zero) on its own
+window (the box grown by LK's reach, 10 px, instead of the dense methods' 16 px), measured 2026-12-18
+00:00 (3 s per row, machine reference 28.7 ms, a helper's job at nice 19 beside it), sequential /
+parallel: 320x240 deployed 0.77 / 0.98 ms, Farneback 7.3x / 5.3x (CPU time 7.3x / 5.6x: 8x still NOT
+met; the same day before the change 6.0x / 3.5x); 640x480 1.41 / 1.72 ms, 13.6x / 11.0x. Shear error
+unchanged on the moving sequence (0.030 / 0.024 px); the shear-range table: at 4x the sequences' shear
+(10 px total) the deployed error is 0.083 px where two levels from zero had reached 0.68 px (and
+before #19 2.19 px). acceptance_sim.py --episodes 20: every figure identical. Fewer points (24, 20)
+would pass 8x (7.6-8.2x in one interleaved run) at a 30-45 % larger shear error, and 28 points raised
+a false slip alarm on the slipping sequence: the point count is not tuned to the target.
 
     python benchmarks/bench_tactile.py --seconds 3 --cv-threads 1 [--json out.json]
 """
@@ -165,9 +178,11 @@ class Sequences:
     render_ms: float
 
 
-def render_sequences(height: int, width: int) -> Sequences:
-    """Calibration, moving-contact and slipping frames for both sensors, with the true shear."""
-    scale = 1.0  # shear in pixels at every size (the renderer's unit), so the moving sequence stays slip-free
+def render_sequences(height: int, width: int, scale: float = 1.0) -> Sequences:
+    """Calibration, moving-contact and slipping frames for both sensors, with the true shear.
+
+    The shear is in pixels at every size (the renderer's unit); at ``scale`` 1 the moving sequence
+    stays slip-free, larger scales test the range a pipeline tracks (``shear_range``)."""
     calibration, moving, slipping = [], [], []
     render_s = []
     for seed in (1, 2):
@@ -205,6 +220,19 @@ def accuracy(name: str, make: Processor, config: TactileConfig, calibration: Sen
     return Accuracy(name, float(error.mean()), float(np.percentile(error, 95)), float(np.median(gain)),
                     processor.slip_threshold_px, sum(m.slip for m in moving), hits, len(SLIP_FRAMES),
                     len(slips - set(SLIP_FRAMES)))
+
+
+def shear_range(height: int, width: int, scales: Sequence[float]) -> list[tuple[float, Accuracy]]:
+    """Each pipeline's accuracy on the sequences with their shear multiplied by each of ``scales``
+    (up to 2.5 x scale px of total shear, stick-slip jumps of 1.4 x scale px)."""
+    out = []
+    for scale in scales:
+        seqs = render_sequences(height, width, scale)
+        for name, (make, method) in PIPELINES.items():
+            config = TactileConfig(flow=method)
+            calibration = calibrate(seqs.calibration[0], config, "left")
+            out.append((scale, accuracy(name, make, config, calibration, seqs)))
+    return out
 
 
 def time_interleaved(steps: dict[str, Callable[[int], object]], seconds: float) -> list[Timing]:
@@ -281,6 +309,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--small-only", action="store_true", help="only 320x240")
     parser.add_argument("--full-frame-flow", action="store_true",
                         help="flow over the whole image instead of the contact window (flow_roi=False)")
+    parser.add_argument("--shear-scales", default="2,3,4",
+                        help="comma-separated multiples of the sequences' shear for the range table "
+                             "('' skips it)")
     parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args(argv)
     reference = measure_reference()
@@ -318,7 +349,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{size:>8} {a.pipeline:<28} {a.shear_error_mean_px:9.3f} {a.shear_error_p95_px:8.3f} "
                   f"{a.shear_gain:6.3f} {a.slip_threshold_px:9.3f} {a.slip_events_moving:7d} "
                   f"{a.slip_hits:3d}/{a.slip_jumps:<2d} {a.slip_false_alarms:6d}")
+        scales = [float(v) for v in args.shear_scales.split(",") if v.strip()]
+        ranges = shear_range(height, width, scales)
+        if ranges:
+            print(f"{size:>8} {'shear range':<28} {'err mean':>9} {'err p95':>8} {'hits':>6}   "
+                  "(shear x scale: largest total shear 2.5 x scale px)")
+        for scale, a in ranges:
+            print(f"{size:>8} {f'x{scale:g} {a.pipeline}':<28} {a.shear_error_mean_px:9.3f} "
+                  f"{a.shear_error_p95_px:8.3f} {a.slip_hits:3d}/{a.slip_jumps:<2d}")
         result["sizes"][size] = {  # type: ignore[index]
+            "shear_range": [{"scale": scale, **asdict(a)} for scale, a in ranges],
             "timings": [asdict(t) for t in timings], "accuracy": [asdict(a) for a in accuracies],
             "render_ms": render_ms, "speedup_over_before": modes["parallel"][1],
             "farneback_over_deployed": modes["parallel"][2],

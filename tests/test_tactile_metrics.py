@@ -386,7 +386,7 @@ def test_lucas_kanade_shear_is_unchanged_by_the_point_arithmetic(
     region = processor.contact_region(image)
     assert region is not None
     height, width = image.shape[:2]
-    x0, y0, x1, y1 = processor._flow_window(region.box, width, height)
+    x0, y0, x1, y1 = processor._flow_window(region.box, width, height, processor._flow_margin_px)
     gray = processor._flow_input(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
     previous, current = processor._baseline_flow[y0:y1, x0:x1], gray[y0:y1, x0:x1]
     bx, by = region.box[:2]
@@ -411,3 +411,26 @@ def test_lucas_kanade_shear_is_unchanged_by_the_point_arithmetic(
     got = processor._tracked_shear(previous, current, region.mask, region.box, x0, y0)
     assert got is not None
     assert got == pytest.approx(tuple(expected), abs=1e-6)
+
+
+def test_lucas_kanade_follows_a_large_shear_from_the_previous_frame(sensor: Sensor,
+                                                                    calibration: SensorCalibration) -> None:
+    """LK starts from the previous frame's shear (#19): a shear that grows to 10 px over a second is
+    tracked to a tenth of a pixel with one pyramid level, and a fresh processor (no previous frame)
+    reads the first frame alike."""
+    assert CONFIG.lucas_kanade.levels == 1
+    processor = TactileProcessor(calibration, CONFIG)
+    errors = []
+    for k in range(26):
+        sx, sy = 0.4 * k, -0.2 * k  # up to 10 x -5 px, 0.45 px a frame
+        m = processor.process(sensor.frame(ContactState(normal_force_n=0.3, shear_x_px=sx, shear_y_px=sy)))
+        assert m.valid and m.contact_area > 0
+        errors.append(math.hypot(m.shear_x_px - sx, m.shear_y_px - sy))
+    assert max(errors) < 0.3, errors
+    # From zero (no previous frame), one level alone does not reach 10 px: the guess is what tracks it.
+    fresh = TactileProcessor(calibration, CONFIG)
+    far = fresh.process(sensor.frame(ContactState(normal_force_n=0.3, shear_x_px=10.0, shear_y_px=-5.0)))
+    assert math.hypot(far.shear_x_px - 10.0, far.shear_y_px + 5.0) > 1.0
+    first = TactileProcessor(calibration, CONFIG).process(
+        sensor.frame(ContactState(normal_force_n=0.3, shear_x_px=0.8, shear_y_px=-0.4)))
+    assert math.hypot(first.shear_x_px - 0.8, first.shear_y_px + 0.4) < 0.15

@@ -65,13 +65,16 @@ class LucasKanadeParams:
     Defaults measured on the synthetic renderer's moving-contact sequence (bench_tactile.py): a 9 px
     window at full resolution tracks the fine gel texture (at half resolution, what DIS at finest
     scale 1 sees, it is too fine for LK); 32 points read the shear as well as 64; without the outlier
-    rule 2-3 mistracked points per 100 frames raised false slip events.
+    rule 2-3 mistracked points per 100 frames raised false slip events. LK starts each frame from the
+    previous frame's shear, so it only has to find the change since then: one pyramid level (the
+    default since #19, was 2) then tracks a total shear of 10 px at 320x240 that two levels from zero
+    lost beyond ~7.5 px, and a stick-slip jump of 3.6 px (bench_tactile.py --shear-scale 3 and 4).
     """
 
     grid_px: int = 8
     max_points: int = 32
     window_px: int = 9
-    levels: int = 2
+    levels: int = 1
     iterations: int = 10
     epsilon_px: float = 0.01
     outlier_px: float = 1.0
@@ -106,7 +109,8 @@ class TactileConfig:
     ``lucas_kanade``, DIS with ``dis_preset`` and ``dis_finest_scale`` (-1 keeps the preset's), or
     Farneback with ``farneback``)
     runs on high-passed grey images (``flow_highpass_sigma_px``, 0 disables) over the mask's bounding
-    box grown by ``flow_margin_px`` when ``flow_roi`` (full frame otherwise). Slip is flagged when
+    box grown by ``flow_margin_px`` (the dense methods; LK's window needs only its own reach,
+    ``(window_px // 2 + 1) * 2**levels``) when ``flow_roi`` (full frame otherwise). Slip is flagged when
     the shear change between consecutive contact frames exceeds
     ``max(slip_min_change_px, slip_noise_factor * noise.shear_change_px.p99)``.
     """

@@ -34,11 +34,14 @@ Pipeline (each step OpenCV, on uint8 images):
    * ``lk`` (default since #19): sparse pyramidal Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``) on a
      regular grid of points inside the mask (``lucas_kanade.grid_px`` apart, coarsened to at most
      ``lucas_kanade.max_points``; the grid is fixed to the image so the same gel points are tracked
-     frame after frame); shear is the mean displacement of the points LK tracked. The reflex only
-     needs that mean, and a few dozen points carry it: on the renderer's moving-contact sequence it
-     reads the ground-truth shear with a smaller error than DIS (benchmarks/bench_tactile.py prints
-     both) at a fraction of the cost (DIS has a ~0.4 ms floor per call even on a small window). If no
-     point can be tracked the dense DIS mean is used for that frame.
+     frame after frame), each starting from the previous contact frame's shear (the change since
+     then is small at 30 fps, so one pyramid level suffices; ``LucasKanadeParams``); its window is
+     the mask's box grown by LK's own reach. Shear is the mean displacement of the points LK
+     tracked. The reflex only needs that mean, and a few dozen points carry it: on the renderer's
+     moving-contact sequence it reads the ground-truth shear with a smaller error than DIS
+     (benchmarks/bench_tactile.py prints both) at a fraction of the cost (DIS has a ~0.4 ms floor per
+     call even on a small window). If no point can be tracked the dense DIS mean (on the dense
+     methods' window) is used for that frame.
    * ``dis``: dense DIS flow, ULTRAFAST preset at finest scale 1 (half resolution), mean inside the
      mask (the default before #19): FAST/ULTRAFAST at their preset scale 2 under-read shear by up to
      ~50 % on rendered frames, scale 1 reads 91-101 % of it.
@@ -161,6 +164,11 @@ class TactileProcessor:
                 self._dis.setFinestScale(config.dis_finest_scale)
         lk: LucasKanadeParams = config.lucas_kanade
         self._lk = lk
+        # LK reads window_px // 2 around a point at every level, i.e. (window_px // 2) * 2**levels
+        # pixels at full resolution on the coarsest one: that (plus a pixel) is all the context its
+        # window needs; the dense methods keep flow_margin_px.
+        self._flow_margin_px = ((lk.window_px // 2 + 1) * 2 ** lk.levels
+                                if self._flow_method is FlowMethod.LK else config.flow_margin_px)
         self._keep: dict[int, list[int]] = {}  # grid points kept per point count (_grid_points)
         self._lk_criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, lk.iterations, lk.epsilon_px)
         self.slip_threshold_px = max(config.slip_min_change_px,
@@ -348,9 +356,26 @@ class TactileProcessor:
                inside: int | None = None) -> tuple[float, float]:
         """``shear_in`` with the mask given on its bounding ``box`` only (it is 0 outside); ``inside``
         is its pixel count where the caller knows it."""
+        if self._flow_method is FlowMethod.LK:
+            previous, current, x0, y0 = self._flow_images(image, box, self._flow_margin_px)
+            tracked = self._tracked_shear(previous, current, box_mask, box, x0, y0, inside)
+            if tracked is not None:
+                return tracked
+        # Dense flow (and LK's fallback) on the dense methods' window.
+        previous, current, x0, y0 = self._flow_images(image, box, self.config.flow_margin_px)
+        flow = self._flow(previous, current)
+        bx, by = box[0] - x0, box[1] - y0  # the box in window coordinates
+        bh, bw = box_mask.shape
+        mean_x, mean_y, _, _ = cv2.mean(flow[by:by + bh, bx:bx + bw], mask=box_mask)
+        return float(mean_x), float(mean_y)
+
+    def _flow_images(self, image: np.ndarray, box: tuple[int, int, int, int],
+                     margin: int) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """The high-passed baseline and current grey images on the flow window around ``box`` (grown
+        by ``margin`` with ``flow_roi``, else the full frame), and the window's origin."""
         height, width = self._shape[:2]
         if self.config.flow_roi:
-            x0, y0, x1, y1 = self._flow_window(box, width, height)
+            x0, y0, x1, y1 = self._flow_window(box, width, height, margin)
         else:
             x0, y0, x1, y1 = 0, 0, width, height
         # The current crop is filtered with the filter's reach of context around it, so it equals
@@ -364,16 +389,7 @@ class TactileProcessor:
                             dst=_packed(scratch.gray, py1 - py0, px1 - px0))
         padded = self._flow_input(gray, scratch)
         current = padded[y0 - py0:y1 - py0, x0 - px0:x1 - px0]
-        previous = self._baseline_flow[y0:y1, x0:x1]
-        if self._flow_method is FlowMethod.LK:
-            tracked = self._tracked_shear(previous, current, box_mask, box, x0, y0, inside)
-            if tracked is not None:
-                return tracked
-        flow = self._flow(previous, current)
-        bx, by = box[0] - x0, box[1] - y0  # the box in window coordinates
-        bh, bw = box_mask.shape
-        mean_x, mean_y, _, _ = cv2.mean(flow[by:by + bh, bx:bx + bw], mask=box_mask)
-        return float(mean_x), float(mean_y)
+        return self._baseline_flow[y0:y1, x0:x1], current, x0, y0
 
     def _tracked_shear(self, previous: np.ndarray, current: np.ndarray, box_mask: np.ndarray,
                        box: tuple[int, int, int, int], window_x: int, window_y: int,
@@ -386,9 +402,17 @@ class TactileProcessor:
         if points is None:
             return None
         lk = self._lk
-        moved, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, points, None,
+        guess, flags = None, 0
+        if self._prev_shear is not None:
+            # Start from the previous frame's shear: LK then only has to find the change since the
+            # last frame (small at 30 fps except in a slip), so one pyramid level tracks a total
+            # shear of 10 px that two levels from zero lose (bench_tactile.py --shear-scale).
+            guess = points + np.array(self._prev_shear, dtype=np.float32)
+            flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+        moved, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, points, guess,
                                                     winSize=(lk.window_px, lk.window_px),
-                                                    maxLevel=lk.levels, criteria=self._lk_criteria)
+                                                    maxLevel=lk.levels, criteria=self._lk_criteria,
+                                                    flags=flags)
         # A few dozen points: plain Python is cheaper than numpy's per-call overhead here.
         shifts = [shift for shift, ok in zip((moved - points).reshape(-1, 2).tolist(),
                                              status.reshape(-1).tolist(), strict=True) if ok == 1]
@@ -455,10 +479,9 @@ class TactileProcessor:
         blurred = cv2.sepFilter2D(gray, -1, kernel, kernel, dst=blurred)
         return cv2.addWeighted(gray, _HIGHPASS_GAIN, blurred, -_HIGHPASS_GAIN, 128.0, dst=out)
 
-    def _flow_window(self, box: tuple[int, int, int, int], width: int,
-                     height: int) -> tuple[int, int, int, int]:
+    def _flow_window(self, box: tuple[int, int, int, int], width: int, height: int,
+                     margin: int) -> tuple[int, int, int, int]:
         x, y, w, h = box
-        margin = self.config.flow_margin_px
         x0, y0, x1, y1 = x - margin, y - margin, x + w + margin, y + h + margin
         # Grow small windows symmetrically to the minimum side, then shift them inside the image.
         x0, x1 = _grow(x0, x1, min(_MIN_FLOW_SIDE_PX, width), width)
@@ -499,8 +522,10 @@ class _Scratch:
 
 def _packed(buffer: np.ndarray, height: int, width: int) -> np.ndarray:
     """A contiguous ``height x width`` (x channels) view of the start of the contiguous ``buffer``."""
-    return buffer.reshape(-1)[:height * width * (buffer.size // (buffer.shape[0] * buffer.shape[1]))] \
-        .reshape((height, width, *buffer.shape[2:]))
+    if buffer.ndim == 2:
+        return buffer.reshape(-1)[:height * width].reshape(height, width)
+    channels = buffer.shape[2]
+    return buffer.reshape(-1)[:height * width * channels].reshape(height, width, channels)
 
 
 def _median(values: list[float]) -> float:
