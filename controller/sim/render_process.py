@@ -26,6 +26,7 @@ import contextlib
 import mmap
 import multiprocessing as mp
 import operator
+import select
 import threading
 import time
 import traceback
@@ -129,13 +130,30 @@ is descheduled by the hypervisor: waking it costs more than the frame and its ca
 (measured: a 0.22 ms frame took 0.6 ms in a worker that blocked between jobs)."""
 
 
-def _wait_hot(conn: Connection, spin_s: float, timeout_s: float | None) -> bool:
-    """True once ``conn`` has data: busy-polls for ``spin_s``, then blocks up to ``timeout_s``."""
-    deadline = time.perf_counter() + spin_s
-    while not conn.poll():
-        if time.perf_counter() >= deadline:
-            return conn.poll(timeout_s)
-    return True
+class _HotWaiter:
+    """Waits for data on one pipe: busy-polls for ``spin_s``, then blocks.
+
+    One ``select.poll`` object registered once: ``Connection.poll`` builds and registers a fresh
+    selector on every call (~10 us), and an episode polls a few thousand times. The pipe's end is
+    unbuffered (a ``Connection`` reads whole messages from the descriptor), so the descriptor being
+    readable is the same test; a closed peer reads as ready, and ``recv`` then raises ``EOFError``.
+    """
+
+    def __init__(self, conn: Connection, spin_s: float) -> None:
+        self.spin_s = spin_s
+        self._poller = select.poll()
+        self._poller.register(conn.fileno(), select.POLLIN)
+
+    def ready(self, timeout_s: float | None) -> bool:
+        """True once the pipe has data (or its peer closed); False after ``timeout_s`` (None: never)."""
+        poll = self._poller.poll
+        if poll(0):
+            return True
+        deadline = time.perf_counter() + self.spin_s
+        while time.perf_counter() < deadline:
+            if poll(0):
+                return True
+        return bool(poll(None if timeout_s is None else max(0.0, timeout_s) * 1e3))
 
 
 def _worker_main(config: StationConfig, rings: list[_Ring], conn: Connection, spin_s: float) -> None:
@@ -171,9 +189,10 @@ def _worker_main(config: StationConfig, rings: list[_Ring], conn: Connection, sp
         except Exception:
             return traceback.format_exc()
 
+    waiter = _HotWaiter(conn, spin_s)
     try:
         while True:
-            _wait_hot(conn, spin_s, None)
+            waiter.ready(None)
             jobs = conn.recv()
             if jobs is None:
                 break
@@ -207,6 +226,7 @@ class _Worker:
                                    name=f"sim-render-{index}")
         self.process.start()
         child.close()
+        self._waiter = _HotWaiter(self.conn, spin_s)
         self.next_job = 0
         self.done_upto = -1
         self.answered = 0
@@ -233,7 +253,7 @@ class _Worker:
             raise self.gone(exc) from exc
 
     def _answer(self, timeout_s: float) -> Any:
-        if not _wait_hot(self.conn, self.spin_s, timeout_s):
+        if not self._waiter.ready(timeout_s):
             raise self.gone(TimeoutError(f"no answer within {timeout_s:g} s"))
         try:
             return self.conn.recv()
