@@ -396,7 +396,7 @@ class RecordingMixin:
         threading.Thread(target=run, name="apply-deletes", daemon=True).start()
 
     def _dataset_root(self, dataset_id: int) -> str:
-        from storage.index.compaction import TRASH_SUFFIX
+        from storage.index.compaction import dataset_row_kind
         from storage.index.models import Dataset
 
         with self._index.session() as session:
@@ -404,7 +404,7 @@ class RecordingMixin:
             if ds is None:
                 raise LookupError(f"no dataset with id {dataset_id}")
             root = ds.root_path
-        if "#purged-" in root or root.endswith(TRASH_SUFFIX):
+        if dataset_row_kind(root) != "dataset":
             raise RuntimeConflict(f"dataset {dataset_id} is the archive of a purge or a trash, "
                                   "not a dataset on disk")
         return root

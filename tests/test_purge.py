@@ -357,6 +357,9 @@ def test_delete_trash_restore_and_purge_over_rest(tmp_path):
         assert c.get(f"/api/datasets/{dataset_id}/trash").json()["count"] == 0
         assert c.get(f"/api/episodes/{ids[0]}").json()["status"] == "missing"
         assert c.post(f"/api/episodes/{ids[0]}/restore").status_code == 409  # purged: gone for good
+        # The trash and the purge archive rows are told apart from the dataset (only it is screened).
+        kinds = {d["id"]: d["kind"] for d in c.get("/api/admin/datasets", headers=adm).json()["datasets"]}
+        assert kinds.pop(dataset_id) == "dataset" and set(kinds.values()) == {"trash", "purge_archive"}, kinds
     reader = DatasetReader(root)
     assert [reader.episode(i).task for i in range(3)] == ["take 2", "open", "take 1"]
     assert fsck.check(root).clean and list_trash(root) == []

@@ -47,7 +47,7 @@ def pending_compactions(dataset: Dataset, root: Path | str) -> list[Compaction]:
 
 
 def _archive(session: Session, dataset: Dataset, c: Compaction, at: datetime) -> Dataset:
-    key = f"{dataset.root_path}#purged-{c.id}"
+    key = f"{dataset.root_path}{PURGE_ARCHIVE_MARK}{c.id}"
     row = session.execute(select(Dataset).where(Dataset.root_path == key)).scalar_one_or_none()
     if row is None:
         row = Dataset(root_path=key, name=f"{dataset.name} (purged {c.id[:8]})"[:255], fps=dataset.fps,
@@ -59,6 +59,16 @@ def _archive(session: Session, dataset: Dataset, c: Compaction, at: datetime) ->
 
 
 TRASH_SUFFIX = "#trash"
+PURGE_ARCHIVE_MARK = "#purged-"
+
+
+def dataset_row_kind(root_path: str) -> str:
+    """``dataset`` (a dataset on disk), ``trash`` (its trash row) or ``purge_archive`` (a purge's rows)."""
+    if root_path.endswith(TRASH_SUFFIX):
+        return "trash"
+    if PURGE_ARCHIVE_MARK in root_path:
+        return "purge_archive"
+    return "dataset"
 
 
 def trash_row(session: Session, dataset: Dataset, at: datetime, create: bool = True) -> Dataset | None:

@@ -70,9 +70,11 @@ def _labels_json(labels: Any, locked: bool, consensus: Any, decision: Any) -> di
 
 
 def datasets(service: LabelingService) -> dict[str, Any]:
-    """Every indexed dataset with its episode count."""
+    """Every indexed dataset with its episode count and ``kind``: ``dataset``, or a dataset's
+    ``trash`` or ``purge_archive`` row (their episodes are not in the dataset on disk)."""
     from sqlalchemy import func, select
 
+    from storage.index.compaction import dataset_row_kind
     from storage.index.models import Dataset, Episode
 
     with service.index.session() as session:
@@ -80,7 +82,8 @@ def datasets(service: LabelingService) -> dict[str, Any]:
             select(Dataset, func.count(Episode.id)).outerjoin(Episode, Episode.dataset_id == Dataset.id)
             .group_by(Dataset.id).order_by(Dataset.id)).all()
         return {"datasets": [{"id": d.id, "name": d.name, "root": d.root_path, "fps": d.fps,
-                              "episodes": int(n)} for d, n in rows]}
+                              "episodes": int(n), "kind": dataset_row_kind(d.root_path)}
+                             for d, n in rows]}
 
 
 def episodes(service: LabelingService, *, dataset_id: int | None = None, status: str | None = None,

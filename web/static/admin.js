@@ -36,7 +36,8 @@ async function start() {
   sel.innerHTML = '<option value="">all datasets</option>';
   pool.innerHTML = "";
   for (const d of st.datasets) {
-    for (const s of [sel, pool]) {
+    // A trash or purge archive row can be looked at, not screened: its episodes left the dataset.
+    for (const s of d.kind === "dataset" ? [sel, pool] : [sel]) {
       const o = document.createElement("option");
       o.value = String(d.id); o.textContent = d.name + " (#" + d.id + ", " + d.episodes + " episodes)";
       s.append(o);
