@@ -1,9 +1,16 @@
 """Running a policy at its own rate: rollout schedules, the policy thread and a replay baseline.
 
 Imports no torch: it talks to any object with the training contract's interface (``spec`` with
-``camera_keys``, ``state_dim``, ``action_dim``, ``chunk_size``, ``uses_tactile``, ``checkpoint_id``, and
-``predict_chunk(obs) -> (chunk_size, 7)`` float32 in physical units), e.g. ``policy.inference``'s
-``LoadedPolicy`` or ``ReplayPolicy`` below.
+``camera_keys``, ``state_dim``, ``action_dim``, ``chunk_size``, ``uses_tactile``, ``checkpoint_id``,
+``action_period_s``, and ``predict_chunk(obs) -> (chunk_size, 7)`` float32 in physical units), e.g.
+``policy.inference``'s ``LoadedPolicy`` or ``ReplayPolicy`` below.
+
+A chunk's entries are spaced ``spec.action_period_s`` apart in time (a policy trained on a 30 fps
+dataset predicts one action per 1/30 s), which need not be the schedule's tick period. Each chunk is
+resampled onto the schedule's tick grid (``resample_chunk``: entry j is the chunk's action for j tick
+periods after the observation, linearly interpolated) before the schedule uses it, so an action is
+executed at the time it was predicted for and the arm moves at the demonstrations' speed, whatever the
+schedule's rate. A spec without ``action_period_s`` (or None) keeps one entry per tick.
 
 Rollout schedules (``RolloutSchedule``), usable with any policy:
 
@@ -51,6 +58,8 @@ class PolicySpecLike(Protocol):
     chunk_size: int
     uses_tactile: bool
     checkpoint_id: str
+    # action_period_s: float | None — seconds between chunk entries; read with getattr (older specs
+    # lack it), see ``resample_chunk``.
 
 
 class PolicyLike(Protocol):
@@ -115,6 +124,22 @@ class TemporalEnsembler:
         return (weights[:, None] * preds).sum(axis=0) / weights.sum()
 
 
+def resample_chunk(chunk: np.ndarray, action_period_s: float | None, tick_s: float) -> np.ndarray:
+    """``chunk`` (entries ``action_period_s`` apart, entry 0 at the observation) on the tick grid:
+    row j is the action for ``j * tick_s`` after the observation (linear interpolation between the
+    neighbouring entries), for every j whose time the chunk covers. None or an equal period: as is."""
+    chunk = np.asarray(chunk)
+    if action_period_s is None or math.isclose(action_period_s, tick_s, rel_tol=1e-9):
+        return chunk
+    require(math.isfinite(action_period_s) and action_period_s > 0, "action_period_s", "must be > 0")
+    horizon = (len(chunk) - 1) * action_period_s
+    x = np.arange(math.floor(horizon / tick_s + 1e-9) + 1) * (tick_s / action_period_s)
+    lo = np.minimum(np.floor(x + 1e-9).astype(int), len(chunk) - 1)
+    hi = np.minimum(lo + 1, len(chunk) - 1)
+    frac = np.clip(x - lo, 0.0, 1.0)[:, None]
+    return chunk[lo] * (1.0 - frac) + chunk[hi] * frac
+
+
 def observation(
     state: Sequence[float], frames: Mapping[str, Frame | None], camera_keys: Sequence[str], t_rollout_s: float
 ) -> dict[str, np.ndarray]:
@@ -147,6 +172,7 @@ class PolicyRunner:
         self.policy = policy
         self.schedule = schedule
         self._wall = wall_clock
+        self._action_period_s: float | None = getattr(policy.spec, "action_period_s", None)
         self._ensembler = TemporalEnsembler(policy.spec.chunk_size, schedule.ensemble_m)
         self._queue: deque[np.ndarray] = deque()
         self._seq = 0
@@ -175,7 +201,8 @@ class PolicyRunner:
         self.queries += 1
         self.last_inference_s = inference_s
         self.total_inference_s += inference_s
-        return chunk, inference_s
+        # Entry j of what the schedule sees = the action for j ticks from now (not j chunk entries).
+        return resample_chunk(chunk, self._action_period_s, self.schedule.period_s), inference_s
 
     def step(self, t_s: float, observe: Callable[[], dict[str, np.ndarray]]) -> PolicyAction:
         """The action for this tick (querying the policy if the schedule says so); ``t_s`` is the
@@ -314,6 +341,7 @@ class ReplaySpec:
     chunk_size: int
     uses_tactile: bool
     checkpoint_id: str
+    action_period_s: float | None = None
 
 
 class ReplayPolicy:
@@ -343,7 +371,7 @@ class ReplayPolicy:
         self.actions = actions
         self.fps = float(fps)
         self.step_s = float(step_s)
-        self.spec = ReplaySpec((), ACTION_DIM, ACTION_DIM, int(chunk_size), False, checkpoint_id)
+        self.spec = ReplaySpec((), ACTION_DIM, ACTION_DIM, int(chunk_size), False, checkpoint_id, self.step_s)
 
     @property
     def duration_s(self) -> float:
@@ -380,5 +408,6 @@ __all__ = [
     "RolloutSchedule",
     "TemporalEnsembler",
     "observation",
+    "resample_chunk",
     "schedule_for",
 ]

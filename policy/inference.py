@@ -4,6 +4,8 @@
 checkpoint's normalization) to one observation and returns the de-normalized (chunk_size, 7) chunk
 in the recorded units (follower joints in rad, gripper in mm). It reads only ``observation.state``
 and the policy's own camera keys, so a tactile-free policy never touches a tactile stream.
+``spec.action_period_s`` is 1 / the training dataset's fps: the chunk's entries are that far apart in
+time (the rollout runtime resamples them onto its schedule's ticks, ``controller.policy_runtime``).
 """
 
 from __future__ import annotations
@@ -34,11 +36,13 @@ class PolicySpec:
     image_hw: tuple[int, int]
     preset: str
     inputs: str
+    action_period_s: float | None = None
+    """Seconds between chunk entries (1 / the training dataset's fps); None: not recorded."""
 
 
 class LoadedPolicy:
     def __init__(self, model: ACT, config: PolicyConfig, norm: Normalization, device: torch.device,
-                 checkpoint_dir: Path) -> None:
+                 checkpoint_dir: Path, action_period_s: float | None = None) -> None:
         self.model = model.eval()
         self.config = config
         self.norm = norm
@@ -49,7 +53,8 @@ class LoadedPolicy:
             camera_keys=tuple(config.camera_keys), state_dim=config.state_dim, action_dim=config.action_dim,
             chunk_size=config.chunk_size, uses_tactile=config.uses_tactile,
             checkpoint_id=f"{run_name}/{checkpoint_dir.name}" if run_name else checkpoint_dir.name,
-            image_hw=(config.image_height, config.image_width), preset=config.preset, inputs=config.inputs)
+            image_hw=(config.image_height, config.image_width), preset=config.preset, inputs=config.inputs,
+            action_period_s=action_period_s)
         self._img_norm = image_norm_tensors(norm, device)
         self._state_mean = norm.state_mean.astype(np.float32)
         self._state_std = norm.state_std.astype(np.float32)
@@ -86,7 +91,17 @@ def load_policy(checkpoint_dir: str | Path, device: str = "cpu") -> LoadedPolicy
     # Pretrained weights were already folded into the checkpoint: do not require the file again.
     model = ACT(_without_weights_file(config)).to(dev)
     model.load_state_dict(files.weights(str(dev)))
-    return LoadedPolicy(model, config, Normalization.from_json(files.normalization), dev, files.path)
+    return LoadedPolicy(model, config, Normalization.from_json(files.normalization), dev, files.path,
+                        action_period_s=dataset_action_period_s(files.dataset))
+
+
+def dataset_action_period_s(dataset: Mapping[str, object]) -> float | None:
+    """1 / fps of the dataset a checkpoint was trained on (its ``dataset.json`` fingerprint)."""
+    fingerprint = dataset.get("fingerprint")
+    fps = fingerprint.get("fps") if isinstance(fingerprint, Mapping) else None
+    if isinstance(fps, int | float) and not isinstance(fps, bool) and fps > 0:
+        return 1.0 / float(fps)
+    return None
 
 
 def _without_weights_file(config: PolicyConfig) -> PolicyConfig:

@@ -24,6 +24,7 @@ from controller.policy_runtime import (
     RolloutSchedule,
     TemporalEnsembler,
     observation,
+    resample_chunk,
     schedule_for,
 )
 from controller.reflex import ReflexConfig, ReflexThresholds
@@ -98,6 +99,38 @@ def test_ensemble_schedule_queries_every_tick_and_smooths() -> None:
     grip = [a.gripper_mm for a in actions]
     assert grip[0] == 70.0 and all(b <= a + 1e-6 for a, b in itertools.pairwise(grip))
     assert 40.0 <= grip[-1] < 70.0
+
+
+def test_resample_chunk_puts_entries_on_the_tick_grid() -> None:
+    chunk = np.arange(30, dtype=np.float64)[:, None] * np.ones((1, 7))  # entry i = i (1/30 s apart)
+    on_ticks = resample_chunk(chunk, 1 / 30, 1 / 15)
+    assert on_ticks[:, 0].tolist() == pytest.approx(np.arange(0, 30, 2).tolist())  # 15 ticks covered
+    on_20hz = resample_chunk(chunk, 1 / 30, 1 / 20)  # between entries: linear interpolation
+    assert on_20hz[:, 0].tolist() == pytest.approx((np.arange(20) * 1.5).tolist())
+    assert resample_chunk(chunk, None, 1 / 15) is chunk and resample_chunk(chunk, 1 / 15, 1 / 15) is chunk
+
+
+def _recorded_at(actions: np.ndarray, t_s: float) -> np.ndarray:
+    x = np.clip(t_s * 30.0, 0, len(actions) - 1)
+    return np.array([np.interp(x, np.arange(len(actions)), actions[:, j]) for j in range(7)])
+
+
+@pytest.mark.parametrize("schedule", [ACT_SCHEDULE, PI05_SCHEDULE], ids=["act", "pi05"])
+def test_a_chunk_at_the_dataset_rate_is_executed_at_its_recorded_speed(schedule: RolloutSchedule) -> None:
+    """A trained policy's chunk holds one action per dataset frame (1/30 s), whatever the schedule's
+    rate: at 15 Hz (ACT) or 20 Hz (pi0.5) entry i is still the action for i/30 s after the
+    observation. Fed one entry per tick, the plan ran at half (two thirds) speed and the rollouts of
+    the default experiment never reached the release within the trial."""
+    demo = _ramp()
+    policy = ReplayPolicy(demo, fps=30.0, step_s=1 / 30, chunk_size=30)  # spaced like a trained chunk
+    assert policy.spec.action_period_s == pytest.approx(1 / 30)
+    runner = PolicyRunner(policy, schedule)
+    period = schedule.period_s
+    for k in range(30):
+        action = runner.step(k * period, lambda k=k: _obs(k * period))
+        expected = _recorded_at(demo, k * period)
+        assert action.gripper_mm == pytest.approx(expected[6], abs=1e-3)
+        assert action.joints_rad[0] == pytest.approx(expected[0], abs=1e-5)
 
 
 def test_bad_policy_output_is_an_error_not_an_action() -> None:

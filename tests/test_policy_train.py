@@ -99,6 +99,8 @@ def test_train_command_end_to_end_and_a_fresh_process_predicts_the_same_chunk(da
     assert policy.spec.camera_keys == ("observation.images.front", "observation.images.wrist")
     assert (policy.spec.state_dim, policy.spec.action_dim, policy.spec.chunk_size) == (7, 7, 5)
     assert not policy.spec.uses_tactile and policy.spec.checkpoint_id == "seed-5/step-00000010"
+    # The chunk's entries are one dataset frame apart (the runtime resamples them onto its ticks).
+    assert policy.spec.action_period_s == pytest.approx(1 / 30)
     rng = np.random.default_rng(0)
     obs = {"observation.state": rng.normal(size=7).astype(np.float32),
            "observation.images.front": rng.integers(0, 255, (60, 80, 3), dtype=np.uint8),

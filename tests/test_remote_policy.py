@@ -30,6 +30,7 @@ def test_replay_over_the_socket_matches_in_process(tmp_path: Path) -> None:
         start_timeout_s=60,
     ) as remote:
         assert remote.spec.chunk_size == 20 and remote.spec.camera_keys == ()
+        assert remote.spec.action_period_s == pytest.approx(local.spec.action_period_s)
         for t in (0.0, 0.7, 2.9, 5.0):
             obs = observation(np.zeros(7), {}, (), t)
             np.testing.assert_array_equal(remote.predict_chunk(obs), local.predict_chunk(obs))

@@ -43,6 +43,7 @@ class ReplayServed:
             "chunk_size": chunk,
             "uses_tactile": False,
             "checkpoint_id": name,
+            "action_period_s": step_s,
         }
 
     def predict(self, obs: dict[str, np.ndarray]) -> np.ndarray:

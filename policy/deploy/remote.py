@@ -36,6 +36,8 @@ class RemoteSpec:
     chunk_size: int
     uses_tactile: bool
     checkpoint_id: str
+    action_period_s: float | None = None
+    """Seconds between chunk entries when the server says (``controller.policy_runtime``)."""
 
 
 class RemotePolicy:
@@ -55,6 +57,7 @@ class RemotePolicy:
             int(s["chunk_size"]),
             bool(s["uses_tactile"]),
             str(s["checkpoint_id"]),
+            float(s["action_period_s"]) if s.get("action_period_s") else None,
         )
 
     @classmethod
