@@ -102,11 +102,17 @@ class EvaluateStep:
     schedule: str = "act"  # act: 15 Hz + temporal ensembling; pi05: 10-step chunk at 20 Hz
     duration_s: float = 20.0  # longest trial, simulated seconds
     # Arbiter thresholds on the policy's gripper output, placed relative to the gripper opening the
-    # reflex demonstrations actually hold the cup at (a reflex-data policy predicts that opening):
-    # close intent below hold + 4 mm (three times the cpu policy's 1.25 mm validation gripper
-    # error), open intent above hold + 10 mm (still below the 70 mm open position).
-    g_close_margin_mm: float = 4.0
-    g_open_margin_mm: float = 10.0
+    # reflex demonstrations actually hold the cup at (a reflex-data policy predicts that opening).
+    # While the reflex holds, the gripper the policy observes stays at the hold opening, so its
+    # release intent never opens the gripper the way the demonstrations' release did: probed on
+    # the reflex demonstrations' own frames (the default run's cpu reflex policy, state and images
+    # frozen at each of 7 demos' last 1.5 s before release, 15 Hz ensembling), the ensembled output
+    # settles at 59.2-62.6 mm = hold + 5.8-9.2 mm, while during the carry it stays at or below
+    # hold + 0.3 mm. Open intent above hold + 5 mm is reached; the earlier hold + 10 mm never was
+    # (0/20 releases in policy + arbiter). Close intent below hold + 3 mm (2.5 times the policy's
+    # 1.1-1.25 mm validation gripper error) keeps a 2 mm hysteresis band between the two.
+    g_close_margin_mm: float = 3.0
+    g_open_margin_mm: float = 5.0
 
     def validate(self) -> None:
         require(self.trials >= 1, "trials", "must be >= 1")
