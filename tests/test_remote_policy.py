@@ -7,6 +7,7 @@ a small randomly initialised ACT saved with ``save_pretrained`` and its processo
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -97,5 +98,34 @@ def test_a_lerobot_act_policy_served_from_the_lerobot_environment(tmp_path: Path
         assert chunk.shape == (10, 7) and np.isfinite(chunk).all()
         # De-normalized by lerobot's postprocessor: the gripper is back in millimetres (mean 60, std 5).
         assert 30.0 < float(chunk[:, 6].mean()) < 90.0
+        assert policy.spec.action_period_s is None  # no train_config.json: one entry per tick
     finally:
         policy.close()
+    # As lerobot-train saves it: train_config.json names the dataset, whose fps spaces the chunk.
+    dataset = tmp_path / "export"
+    (dataset / "meta").mkdir(parents=True)
+    (dataset / "meta" / "info.json").write_text(json.dumps({"fps": 30}))
+    (ckpt / "train_config.json").write_text(json.dumps({"dataset": {"repo_id": "x", "root": str(dataset)}}))
+    policy = load_checkpoint(f"lerobot:{ckpt}", 0.05)
+    try:
+        assert policy.spec.action_period_s == pytest.approx(1 / 30)
+    finally:
+        policy.close()
+
+
+def test_the_lerobot_chunk_spacing_comes_from_the_training_dataset(tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(sys, "path", list(sys.path))  # the script puts its folder first on sys.path
+    from policy.deploy.policy_server import lerobot_action_period_s
+
+    assert lerobot_action_period_s(tmp_path) is None  # nothing recorded
+    (tmp_path / "train_config.json").write_text(json.dumps({"dataset": {"repo_id": "x", "root": None}}))
+    assert lerobot_action_period_s(tmp_path) is None  # a hub dataset: no local root
+    (tmp_path / "train_config.json").write_text(
+        json.dumps({"dataset": {"repo_id": "x", "root": str(tmp_path / "gone")}}))
+    assert lerobot_action_period_s(tmp_path) is None  # the dataset is gone
+    (tmp_path / "ds" / "meta").mkdir(parents=True)
+    (tmp_path / "ds" / "meta" / "info.json").write_text(json.dumps({"fps": 25}))
+    (tmp_path / "train_config.json").write_text(
+        json.dumps({"dataset": {"repo_id": "x", "root": str(tmp_path / "ds")}}))
+    assert lerobot_action_period_s(tmp_path) == pytest.approx(0.04)

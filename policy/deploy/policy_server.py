@@ -16,6 +16,7 @@ lerobot environment, where the station's packages are not installed.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import socket
 import sys
@@ -56,6 +57,22 @@ class ReplayServed:
         return self.actions[idx]
 
 
+def lerobot_action_period_s(path: str | Path) -> float | None:
+    """Seconds between a lerobot policy's chunk entries: 1 / fps of the dataset it was trained on,
+    which ``lerobot-train`` names in the ``train_config.json`` it saves beside the weights
+    (``dataset.root``, whose ``meta/info.json`` has the fps). None when that is not recorded or the
+    dataset is gone: the station then takes one entry per tick (``controller.policy_runtime``)."""
+    try:
+        config = json.loads((Path(path) / "train_config.json").read_text(encoding="utf-8"))
+        root = (config.get("dataset") or {}).get("root")
+        if not root:
+            return None
+        fps = float(json.loads((Path(root) / "meta" / "info.json").read_text(encoding="utf-8"))["fps"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    return 1.0 / fps if fps > 0 and fps == fps and fps != float("inf") else None
+
+
 class LerobotServed:
     """Any lerobot policy saved with ``save_pretrained`` (config, weights and its processors)."""
 
@@ -82,7 +99,11 @@ class LerobotServed:
             "chunk_size": int(cfg.chunk_size),
             "uses_tactile": any("tactile" in k for k in cams),
             "checkpoint_id": f"lerobot:{cfg.type}:{Path(path).name}",
+            "action_period_s": lerobot_action_period_s(path),
         }
+        if self.spec["action_period_s"] is None:
+            print(f"policy_server: {path} does not say its dataset's fps (train_config.json); "
+                  "its chunk is taken as one entry per tick", file=sys.stderr)
 
     def predict(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         torch = self.torch
