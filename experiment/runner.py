@@ -380,8 +380,20 @@ class Experiment:
         def cell_run(variant: Variant, seed: int, condition: Condition, arbiter: bool) -> None:
             name = self._eval_dataset(variant, seed, condition, arbiter)
             have = self._episodes(name)
+            settings = self._cell_settings(variant, seed, condition, arbiter)
+            recorded = self._recorded_settings(name)
+            if have > 0 and recorded is not None and recorded != settings:
+                changed = sorted(k for k in settings.keys() | recorded.keys()
+                                 if settings.get(k) != recorded.get(k))
+                raise ExperimentError(
+                    f"evaluate: {name} holds {have} trials recorded with other settings (changed: "
+                    f"{', '.join(changed)}); move its dataset aside or run with a fresh --out")
             if have >= e.trials:
                 return
+            if have == 0 or recorded is None:
+                path = self._settings_path(name)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(json.dumps(settings, indent=2, sort_keys=True), encoding="utf-8")
             # Resume an interrupted cell: trial i always has scene seed e.seed + i (paired rows).
             self._say(f"  evaluate {name}")
             self.run(["evaluate", "--checkpoint", str(self._run_dir(variant, seed)),
@@ -399,6 +411,28 @@ class Experiment:
         self._label_datasets(names)
         return {"datasets": names}
 
+    def _settings_path(self, name: str) -> Path:
+        return self.out / "evaluate" / name / "settings.json"
+
+    def _recorded_settings(self, name: str) -> dict[str, Any] | None:
+        path = self._settings_path(name)
+        if not path.is_file():  # a cell from before settings were recorded: taken as it is
+            return None
+        return json.loads(path.read_text(encoding="utf-8"))
+
+    def _cell_settings(self, variant: Variant, seed: int, condition: Condition,
+                       arbiter: bool) -> dict[str, Any]:
+        """What a cell's trials depend on besides the code: the policy (its run's summary), the
+        condition, the gripper mode, the scene seeds, the schedule, the trial length and the
+        arbiter's thresholds. A resumed cell must have been recorded with the same."""
+        e = self.plan.evaluate
+        summary = self._run_dir(variant, seed) / "summary.json"
+        return {"checkpoint": str(self._run_dir(variant, seed)),
+                "checkpoint_summary": summary.read_text(encoding="utf-8") if summary.is_file() else None,
+                "condition": condition.value, "arbiter": arbiter, "seed": e.seed,
+                "schedule": e.schedule, "duration_s": e.duration_s,
+                "thresholds": self._arbiter_thresholds() if arbiter else []}
+
     def _arbiter_thresholds(self) -> list[str]:
         hold = (self.record("pools") or {}).get("hold_opening_mm")
         if hold is None:  # no stable reflex hold measured: the controller's own defaults
@@ -408,6 +442,13 @@ class Experiment:
                 "--g-open-mm", f"{hold + e.g_open_margin_mm:.2f}"]
 
     def valid_evaluate(self, rec: dict[str, Any]) -> bool:
+        # Complete, and recorded with today's settings (a changed plan reruns the step, which then
+        # refuses the stale cells with a clear error instead of reporting them).
+        for cell in self._cells():
+            name = self._eval_dataset(*cell)
+            recorded = self._recorded_settings(name)
+            if recorded is not None and recorded != self._cell_settings(*cell):
+                return False
         return all(self._episodes(n) >= self.plan.evaluate.trials for n in rec.get("datasets", []))
 
     # 6. report

@@ -82,3 +82,25 @@ def test_bad_plan_names_the_field(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert "train.steps" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "out").exists()
+
+
+def test_a_rerun_with_other_evaluation_settings_refuses_the_recorded_cells(run: tuple[Path, str]) -> None:
+    import dataclasses
+
+    out, _ = run
+    plan = quick_plan()
+    changed = dataclasses.replace(plan, evaluate=dataclasses.replace(
+        plan.evaluate, g_open_margin_mm=plan.evaluate.g_open_margin_mm + 1.0))
+    saved_plan = (out / "plan.json").read_bytes()
+    calls: list[str] = []
+    try:
+        with pytest.raises(ExperimentError, match="other settings \\(changed: thresholds\\)"):
+            Experiment(changed, out, run=lambda args, log: calls.append(args[0]),
+                       stream=io.StringIO()).run_all()
+    finally:
+        (out / "plan.json").write_bytes(saved_plan)
+    assert calls == []  # nothing ran: the stale cells were refused before any trial
+    # The same plan again is still complete.
+    said = io.StringIO()
+    Experiment(plan, out, run=lambda args, log: calls.append(args[0]), stream=said).run_all()
+    assert "[evaluate] done earlier" in said.getvalue() and calls == []
