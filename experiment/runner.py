@@ -382,9 +382,8 @@ class Experiment:
             have = self._episodes(name)
             settings = self._cell_settings(variant, seed, condition, arbiter)
             recorded = self._recorded_settings(name)
-            if have > 0 and recorded is not None and recorded != settings:
-                changed = sorted(k for k in settings.keys() | recorded.keys()
-                                 if settings.get(k) != recorded.get(k))
+            changed = _changed_keys(recorded, settings)
+            if have > 0 and changed:
                 raise ExperimentError(
                     f"evaluate: {name} holds {have} trials recorded with other settings (changed: "
                     f"{', '.join(changed)}); move its dataset aside or run with a fresh --out")
@@ -444,11 +443,9 @@ class Experiment:
     def valid_evaluate(self, rec: dict[str, Any]) -> bool:
         # Complete, and recorded with today's settings (a changed plan reruns the step, which then
         # refuses the stale cells with a clear error instead of reporting them).
-        for cell in self._cells():
-            name = self._eval_dataset(*cell)
-            recorded = self._recorded_settings(name)
-            if recorded is not None and recorded != self._cell_settings(*cell):
-                return False
+        if any(_changed_keys(self._recorded_settings(self._eval_dataset(*cell)), self._cell_settings(*cell))
+               for cell in self._cells()):
+            return False
         return all(self._episodes(n) >= self.plan.evaluate.trials for n in rec.get("datasets", []))
 
     # 6. report
@@ -495,6 +492,13 @@ class Experiment:
 
     def valid_report(self, rec: dict[str, Any]) -> bool:
         return False  # always rebuilt: cheap, and it must reflect the latest labels
+
+
+def _changed_keys(recorded: dict[str, Any] | None, settings: dict[str, Any]) -> list[str]:
+    """The settings a cell was recorded with that differ from ``settings`` (none when not recorded)."""
+    if recorded is None:
+        return []
+    return sorted(k for k in settings.keys() | recorded.keys() if settings.get(k) != recorded.get(k))
 
 
 def _band_json(band: TeacherBand) -> dict[str, Any]:

@@ -214,7 +214,7 @@ class RecordingMixin:
     def episodes(self) -> list[dict[str, Any]]:
         from sqlalchemy import select
 
-        from storage.index.compaction import TRASH_SUFFIX
+        from storage.index.compaction import TRASH_SUFFIX, dataset_row_kind
         from storage.index.models import Dataset, Episode
 
         with self._index.session() as session:
@@ -232,7 +232,7 @@ class RecordingMixin:
                 # The dataset on disk the row belongs to (a trashed row's own dataset row is the trash).
                 owner = live.get(root[: -len(TRASH_SUFFIX)] if in_trash else root)
                 item["in_trash"] = in_trash
-                gone = "#purged-" in root or owner is None
+                gone = dataset_row_kind(root) == "purge_archive" or owner is None
                 item["dataset_id"] = None if gone else owner[0]
                 item["dataset_name"] = None if gone else owner[1]
                 out.append(item)
