@@ -374,10 +374,13 @@ def cv2_bounding_rect(mask: np.ndarray) -> tuple[int, int, int, int]:
     return tuple(int(v) for v in cv2.boundingRect(mask))  # type: ignore[return-value]
 
 
+@pytest.mark.parametrize("untracked", [0, 3])
 def test_lucas_kanade_shear_is_unchanged_by_the_point_arithmetic(
-        sensor: Sensor, calibration: SensorCalibration, monkeypatch: pytest.MonkeyPatch) -> None:
+        sensor: Sensor, calibration: SensorCalibration, monkeypatch: pytest.MonkeyPatch,
+        untracked: int) -> None:
     """The median/outlier/mean step over the tracked points (plain Python since #19) equals the numpy
-    formulation: median per axis, drop points farther than outlier_px in x or y, mean the rest."""
+    formulation: median per axis, drop points farther than outlier_px in x or y, mean the rest; points
+    LK lost (status 0) count in none of it."""
     import cv2
 
     processor = TactileProcessor(calibration, CONFIG)
@@ -395,6 +398,11 @@ def test_lucas_kanade_shear_is_unchanged_by_the_point_arithmetic(
     moved, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, points, None,
                                                 winSize=(lk.window_px, lk.window_px), maxLevel=lk.levels,
                                                 criteria=processor._lk_criteria)
+    status, moved = status.copy(), moved.copy()
+    if untracked:
+        status[-untracked:] = 0
+        # A lost point's position is meaningless: off by less than outlier_px, it would bias the mean.
+        moved[-untracked:] += 0.5
     shift = (moved - points).reshape(-1, 2)[status.reshape(-1) == 1].astype(np.float64)
     shift[0] += (5.0, -4.0)  # one mistracked point, which the outlier rule must drop
     keep = np.abs(shift - np.median(shift, axis=0)).max(axis=1) <= lk.outlier_px

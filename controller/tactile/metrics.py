@@ -177,7 +177,9 @@ class TactileProcessor:
         self._highpass_radius = math.ceil(3.0 * sigma) if sigma > 0.0 else 0
         # GaussianBlur's bit-exact uint8 path costs ~5x a separable filter with the same kernel on
         # a 19-tap kernel; the results differ by at most one grey level.
-        self._highpass_kernel = (cv2.getGaussianKernel(2 * self._highpass_radius + 1, sigma)
+        # A float32 kernel filters ~10 % faster than getGaussianKernel's float64 one (the uint8
+        # results are identical on bench_tactile's sequences, tested).
+        self._highpass_kernel = (cv2.getGaussianKernel(2 * self._highpass_radius + 1, sigma, cv2.CV_32F)
                                  if self._highpass_radius else None)
         self._baseline_flow = self._flow_input(self._baseline_gray)
         self._prev_shear: tuple[float, float] | None = None
@@ -414,19 +416,27 @@ class TactileProcessor:
                                                     maxLevel=lk.levels, criteria=self._lk_criteria,
                                                     flags=flags)
         # A few dozen points: plain Python is cheaper than numpy's per-call overhead here.
-        shifts = [shift for shift, ok in zip((moved - points).reshape(-1, 2).tolist(),
-                                             status.reshape(-1).tolist(), strict=True) if ok == 1]
-        if not shifts:
-            return None
+        shift = (moved - points).reshape(-1, 2)
+        xs, ys = shift[:, 0].tolist(), shift[:, 1].tolist()
+        if cv2.countNonZero(status) < len(xs):  # usually every point is tracked
+            ok = status.reshape(-1).tolist()
+            xs = [x for x, flag in zip(xs, ok, strict=True) if flag == 1]
+            ys = [y for y, flag in zip(ys, ok, strict=True) if flag == 1]
+            if not xs:
+                return None
         # A point LK locked onto the wrong texture is off by pixels, not hundredths: drop points
         # farther than outlier_px from the median displacement before averaging.
-        median_x = _median([dx for dx, _ in shifts])
-        median_y = _median([dy for _, dy in shifts])
+        median_x, median_y = _median(xs), _median(ys)
         limit = lk.outlier_px
-        inliers = [(dx, dy) for dx, dy in shifts
-                   if abs(dx - median_x) <= limit and abs(dy - median_y) <= limit] or shifts
-        count = len(inliers)
-        return math.fsum(dx for dx, _ in inliers) / count, math.fsum(dy for _, dy in inliers) / count
+        inliers = [i for i, (dx, dy) in enumerate(zip(xs, ys, strict=True))
+                   if abs(dx - median_x) <= limit and abs(dy - median_y) <= limit]
+        if len(inliers) < len(xs):
+            if not inliers:
+                inliers = list(range(len(xs)))
+            xs, ys = [xs[i] for i in inliers], [ys[i] for i in inliers]
+        count = len(xs)
+        # fsum is exact, so the mean does not depend on the points' order.
+        return math.fsum(xs) / count, math.fsum(ys) / count
 
     def _grid_points(self, mask: np.ndarray, x0: int, y0: int, shift_x: int = 0,
                      shift_y: int = 0, inside: int | None = None) -> np.ndarray | None:
