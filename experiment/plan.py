@@ -100,7 +100,14 @@ class EvaluateStep:
     arbiter: tuple[bool, ...] = (False, True)  # policy-only and policy + arbiter
     seed: int = 1000  # trial i uses scene seed seed + i for every policy and gripper mode
     schedule: str = "act"  # act: 15 Hz + temporal ensembling; pi05: 10-step chunk at 20 Hz
-    duration_s: float = 20.0  # longest trial, simulated seconds
+    # Longest trial, simulated seconds. None: duration_factor x the longest demonstration this plan
+    # collected (reflex or manual), the same for every cell. A trial cut off before a policy had
+    # the time its slowest demonstrations took would count their pace as a failure: the earlier
+    # fixed 20 s lay below the default plan's manual demonstrations (15.5-20.1 s, median 17.9 s;
+    # reflex 10.6-12.5 s), and 9 of visual-manual's 20 policy-only ID trials ended there not lifted.
+    # 1.5 leaves a slow demonstration's pace half as much time again (hesitation, a re-grasp).
+    duration_s: float | None = None
+    duration_factor: float = 1.5
     # Arbiter thresholds on the policy's gripper output, placed relative to the gripper opening the
     # reflex demonstrations actually hold the cup at (a reflex-data policy predicts that opening).
     # While the reflex holds, the gripper the policy observes stays at the hold opening, so its
@@ -118,7 +125,8 @@ class EvaluateStep:
         require(self.trials >= 1, "trials", "must be >= 1")
         require(self.schedule in ("act", "pi05"), "schedule", "must be 'act' or 'pi05'")
         # A trial needs time to reach, grasp and lift (reflex-station evaluate refuses <= 5 s).
-        require(self.duration_s > 5.0, "duration_s", "must be > 5 s")
+        require(self.duration_s is None or self.duration_s > 5.0, "duration_s", "must be > 5 s")
+        require(1.0 <= self.duration_factor <= 10.0, "duration_factor", "must be in [1, 10]")
         require(0 < self.g_close_margin_mm < self.g_open_margin_mm, "g_open_margin_mm",
                 "must be larger than g_close_margin_mm (> 0)")
         require(len(self.conditions) > 0, "conditions", "name at least one condition")

@@ -78,6 +78,7 @@ class ReportInput:
     labels_simulated: bool = True
     step_wall_s: dict[str, float] = field(default_factory=dict)
     main_seed: int | None = None  # the single-run tables' training seed (the plan's first); None: lowest
+    evaluation: dict[str, Any] = field(default_factory=dict)  # trial length, schedule, thresholds
 
 
 # ------------------------------------------------------------------------------------------ cells
@@ -397,6 +398,7 @@ def render_html(data: ReportInput) -> str:
     alt = f"; p10–p90 variant {html.escape(data.band_p10_p90.text())}" if data.band_p10_p90 else ""
     sim = html.escape(json.dumps(data.simulator, indent=1, sort_keys=True)) if data.simulator else "—"
     steps = "".join(f"<li>{html.escape(k)}: {v:.0f} s</li>" for k, v in data.step_wall_s.items())
+    evaluation = html.escape(json.dumps(data.evaluation, indent=1, sort_keys=True))
     return (
         "<!doctype html><html><head><meta charset=utf-8>"
         f"<title>Reflex Station experiment: {html.escape(data.plan_name)}</title><style>{_STYLE}</style>"
@@ -408,6 +410,8 @@ def render_html(data: ReportInput) -> str:
         + "".join(_table_html(t) for t in builder.tables())
         + f"<section id=plot><h2>F_n,min over time</h2>{killer_plot_svg(data.trials, data.band)}</section>"
         + _trials_html(data.trials)
+        + (f"<section id=evaluation><h2>Evaluation settings</h2><pre>{evaluation}</pre></section>"
+           if data.evaluation else "")
         + f"<section id=sim><h2>Simulator parameters</h2><pre>{sim}</pre>"
         f"<pre class=sens>{html.escape(data.sensitivity_note)}</pre></section>"
         + (f"<section id=time><h2>Wall time per step</h2><ul>{steps}</ul></section>" if steps else "")

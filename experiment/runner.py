@@ -19,6 +19,7 @@ corrupts the plan's state: a step's record is written (atomically) only after it
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -97,6 +98,7 @@ class Experiment:
     _units_done: int = field(default=0, init=False, repr=False)
     _progress_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
     _t0: float = field(default_factory=time.monotonic, init=False, repr=False)
+    _trial_duration_s: float | None = field(default=None, init=False, repr=False)
 
     # ----------------------------------------------------------------------------- bookkeeping
 
@@ -398,7 +400,7 @@ class Experiment:
             self.run(["evaluate", "--checkpoint", str(self._run_dir(variant, seed)),
                       "--trials", str(e.trials - have), "--condition", condition.value,
                       "--arbiter", "on" if arbiter else "off", "--seed", str(e.seed + have),
-                      "--schedule", e.schedule, "--duration-s", str(e.duration_s),
+                      "--schedule", e.schedule, "--duration-s", f"{self.trial_duration_s():.1f}",
                       *self._arbiter_thresholds(), *self._threads_args(),
                       "--out", str(self.data_dir), "--dataset", name,
                       # each cell its own trials.csv / summary.json (cells run side by side)
@@ -429,8 +431,29 @@ class Experiment:
         return {"checkpoint": str(self._run_dir(variant, seed)),
                 "checkpoint_summary": summary.read_text(encoding="utf-8") if summary.is_file() else None,
                 "condition": condition.value, "arbiter": arbiter, "seed": e.seed,
-                "schedule": e.schedule, "duration_s": e.duration_s,
+                "schedule": e.schedule, "duration_s": round(self.trial_duration_s(), 1),
                 "thresholds": self._arbiter_thresholds() if arbiter else []}
+
+    def trial_duration_s(self) -> float:
+        """The plan's trial length, or ``duration_factor`` x the longest collected demonstration
+        (rounded up to 0.1 s, so the recorded settings match on a resume)."""
+        e = self.plan.evaluate
+        if e.duration_s is not None:
+            return e.duration_s
+        if self._trial_duration_s is None:
+            self._trial_duration_s = self._demo_sized_duration_s(e.duration_factor)
+        return self._trial_duration_s
+
+    def _demo_sized_duration_s(self, factor: float) -> float:
+        longest_s = 0.0
+        for name in (REFLEX_DATASET, MANUAL_DATASET):
+            root = self.data_dir / "datasets" / name
+            if (root / "meta" / "info.json").is_file():
+                longest_s = max([longest_s, *(ep.duration_s for ep in DatasetReader(root).episodes(False))])
+        if longest_s <= 0.0:
+            raise ExperimentError("evaluate: no collected demonstration to size the trials by; "
+                                  "set evaluate.duration_s in the plan")
+        return math.ceil(10.0 * factor * longest_s - 1e-9) / 10.0
 
     def _arbiter_thresholds(self) -> list[str]:
         hold = (self.record("pools") or {}).get("hold_opening_mm")
@@ -486,9 +509,21 @@ class Experiment:
         data = ReportInput(self.plan.name, tuple(trials), band, p1090, simulator=_simulator_params(),
                            sensitivity_note=_sensitivity_text(),
                            labels_simulated=self._simulated(), step_wall_s=walls,
-                           main_seed=self.plan.train.seeds[0])
+                           main_seed=self.plan.train.seeds[0], evaluation=self._evaluation_settings())
         path = write_report(data, self.out)
         return {"report": str(path), "trials": len(trials)}
+
+    def _evaluation_settings(self) -> dict[str, Any]:
+        e = self.plan.evaluate
+        rule = ("plan" if e.duration_s is not None
+                else f"{e.duration_factor:g} x the longest collected demonstration")
+        try:
+            duration: float | str = self.trial_duration_s()
+        except ExperimentError as exc:
+            duration = str(exc)
+        return {"trial_duration_s": duration, "trial_duration_rule": rule, "schedule": e.schedule,
+                "trials_per_cell": e.trials, "first_scene_seed": e.seed,
+                "arbiter_thresholds": self._arbiter_thresholds() or "controller defaults"}
 
     def valid_report(self, rec: dict[str, Any]) -> bool:
         return False  # always rebuilt: cheap, and it must reflect the latest labels

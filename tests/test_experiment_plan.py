@@ -25,6 +25,8 @@ def test_default_plan_is_the_papers_protocol() -> None:
     assert set(plan.train.variants) == set(Variant) and plan.train.dyn_loss == 0.1
     assert plan.evaluate.trials == 20 and set(plan.evaluate.conditions) == set(Condition)
     assert plan.evaluate.arbiter == (False, True)
+    # Trials sized by the collected demonstrations, not a fixed length (experiment.plan.EvaluateStep).
+    assert plan.evaluate.duration_s is None and plan.evaluate.duration_factor == 1.5
     assert multiseed_plan().train.seeds == PAPER_SEEDS
     assert quick_plan().collect.reflex_episodes < 10
     for built_in in (plan, quick_plan(), multiseed_plan()):  # the built-in plans obey their own rules
@@ -48,6 +50,8 @@ def test_plan_from_toml(tmp_path) -> None:  # type: ignore[no-untyped-def]
     ({"collect": {"manual_episodes": 10}}, "pools.visual_n"),
     ({"evaluate": {"trials": True}}, "evaluate.trials"),
     ({"colect": {}}, "colect"),
+    ({"evaluate": {"duration_s": 3.0}}, "evaluate.duration_s"),
+    ({"evaluate": {"duration_factor": 0.5}}, "evaluate.duration_factor"),
 ])
 def test_bad_plans_name_the_field(data: dict, field: str) -> None:
     with pytest.raises(ConfigError) as info:

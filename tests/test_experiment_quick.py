@@ -104,3 +104,35 @@ def test_a_rerun_with_other_evaluation_settings_refuses_the_recorded_cells(run: 
     said = io.StringIO()
     Experiment(plan, out, run=lambda args, log: calls.append(args[0]), stream=said).run_all()
     assert "[evaluate] done earlier" in said.getvalue() and calls == []
+
+
+def test_trials_last_a_stated_multiple_of_the_longest_demonstration(run: tuple[Path, str],
+                                                                     tmp_path: Path) -> None:
+    """Without a plan value, every cell's trials last duration_factor x the longest collected
+    demonstration (a policy is not cut off before its slowest demonstrations' pace), and the report
+    prints the length and its rule."""
+    import dataclasses
+    import math
+
+    import pyarrow.parquet as pq
+
+    out, _ = run
+    plan = quick_plan()
+    auto = dataclasses.replace(plan, evaluate=dataclasses.replace(plan.evaluate, duration_s=None,
+                                                                  duration_factor=1.5))
+    longest_s = 0.0
+    for name in ("demos_reflex", "demos_manual"):
+        root = out / "station" / "datasets" / name
+        fps = json.loads((root / "meta" / "info.json").read_text())["fps"]
+        for path in (root / "meta" / "episodes").rglob("*.parquet"):
+            longest_s = max(longest_s, max(pq.read_table(path).column("length").to_pylist()) / fps)
+    expected = math.ceil(10 * 1.5 * longest_s - 1e-9) / 10
+    assert Experiment(auto, out, stream=io.StringIO()).trial_duration_s() == pytest.approx(expected)
+    assert Experiment(plan, out, stream=io.StringIO()).trial_duration_s() == plan.evaluate.duration_s
+    with pytest.raises(ExperimentError, match="no collected demonstration"):
+        Experiment(auto, tmp_path / "empty", stream=io.StringIO()).trial_duration_s()
+    import html
+
+    text = html.unescape((out / "report.html").read_text(encoding="utf-8"))
+    assert "Evaluation settings" in text
+    assert '"trial_duration_s": 12.0' in text and '"trial_duration_rule": "plan"' in text
