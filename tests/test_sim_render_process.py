@@ -21,7 +21,7 @@ from controller.sim.render_process import (
     decode_payload,
     encode_payload,
 )
-from controller.sim.station import STREAMS, SimStation, StationHardware
+from controller.sim.station import STREAMS, ReadGrid, SimStation, StationHardware
 from controller.sim.tactile_render import ContactState
 from controller.station_config import StationConfig
 from controller.types import ControlMode
@@ -77,6 +77,63 @@ def test_a_render_process_draws_the_same_frames(hardware: StationHardware, all_s
         assert not remote[name][-1].flags.writeable  # frames are read-only, like local ones
 
 
+def _grid_reads(hardware: StationHardware, renderer: RenderProcess | None, grid: ReadGrid,
+                off_grid: bool = False) -> tuple[SimStation, list[tuple[str, int, bytes]]]:
+    """The two cameras read with ``latest_frame`` on ``grid`` for 2 s (with ``off_grid`` also
+    halfway between), rendered ahead only where a grid read returns the frame."""
+    station = SimStation(seed=4, hardware=hardware)
+    station.connect_all()
+    station.follower.enable()
+    cameras = ("front_camera", "wrist_camera")
+    if renderer is not None:
+        station.render_ahead(renderer, cameras, grid, cameras)
+    reads = []
+    times = [grid.start_s + k * grid.period_s for k in range(60)]
+    if off_grid:
+        times = sorted([*times, *(t + 0.5 * grid.period_s for t in times)])
+    closing = False
+    for t in times:
+        if t >= 0.7 and not closing:
+            station.follower.command_gripper(20.0, 1.0)
+            closing = True
+        station.advance_to(t)
+        for name in cameras:
+            frame = getattr(station, name).latest_frame()
+            if frame is not None:
+                reads.append((name, frame.seq, frame.image.tobytes()))
+    return station, reads
+
+
+def test_frames_that_no_read_returns_are_not_rendered_ahead(hardware: StationHardware,
+                                                            all_streams: RenderProcess,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    submitted: list[tuple[str, int]] = []
+    submit = all_streams.submit
+
+    def counted(stream, cup_name, payload, seq):
+        submitted.append((stream, seq))
+        return submit(stream, cup_name, payload, seq)
+
+    monkeypatch.setattr(all_streams, "submit", counted)
+    # Reads 1 ms after a front frame's nominal arrival (latency 50 ms + phase 4 ms): the jitter
+    # often delays a frame past its read, and the next frame then overtakes it.
+    grid = ReadGrid(0.055, 1.0 / 30.0)
+    _, local = _grid_reads(hardware, None, grid)
+    station, remote = _grid_reads(hardware, all_streams, grid)
+    assert remote == local and len(local) > 100
+    front = station.front_camera
+    assert front.skipped_unread > 3 and front.misjudged == 0
+    read = {(name, seq) for name, seq, _ in local}
+    assert read <= set(submitted)
+    # Only the last frames (their reads would come after the end) are drawn and not read.
+    assert len(set(submitted) - read) <= 6
+    # Reads the schedule did not announce get their frames all the same (drawn in this process).
+    _, local = _grid_reads(hardware, None, grid, off_grid=True)
+    station, remote = _grid_reads(hardware, all_streams, grid, off_grid=True)
+    assert remote == local
+    assert station.front_camera.misjudged >= 1
+
+
 class Digest:
     """Episode sink hashing every image as it comes (an episode's frames are ~0.8 GB)."""
 
@@ -98,9 +155,13 @@ def test_an_episode_with_a_render_process_is_the_same_episode(hardware: StationH
     config = EpisodeConfig(mode=ControlMode.REFLEX, seed=2)
     local_digest, remote_digest = Digest(), Digest()
     local = EpisodeRunner(config, hardware=hardware).run(local_digest)
-    remote = EpisodeRunner(config, hardware=hardware, renderer=all_streams).run(remote_digest)
+    runner = EpisodeRunner(config, hardware=hardware, renderer=all_streams)
+    remote = runner.run(remote_digest)
     assert remote.outcome == local.outcome and remote.frames == local.frames == local_digest.frames > 100
     assert remote_digest.sha.hexdigest() == local_digest.sha.hexdigest()
+    # The cameras' frames that no record reads were not drawn; every frame a record read was.
+    assert all(stream.misjudged == 0 for stream in runner.station.streams)
+    assert runner.station.front_camera.skipped_unread > 0
 
 
 def test_a_failed_render_raises_with_the_workers_traceback(all_streams: RenderProcess) -> None:

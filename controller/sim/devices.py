@@ -205,10 +205,14 @@ class _Exposure:
     image: np.ndarray | None = None
     result: Callable[[], np.ndarray] | None = None
     """Waits for the frame rendered elsewhere (``render_ahead``)."""
+    unread: bool = False
+    """Not rendered ahead: the reader's schedule said no read returns it."""
 
 
 RenderAhead = Callable[[Any, int], Callable[[], np.ndarray]]
 """``submit(payload, seq)`` starts rendering a frame elsewhere and returns ``result()``."""
+ReadBetween = Callable[[float, float], bool]
+"""``read_between(arrival_s, next_arrival_s)``: whether a read falls while a frame is the newest."""
 
 
 
@@ -251,33 +255,72 @@ class FrameStream(_Connectable):
         self._pending: deque[_Exposure] = deque(maxlen=max(4, math.ceil(reach_s * fps) + 3))
         self._render_lock = threading.Lock()
         self._render_ahead: RenderAhead | None = None
+        self._read_between: ReadBetween | None = None
+        self._deliveries: deque[float | None] = deque()
+        """Arrival times (None: dropped) of the frames from ``_next_index`` on, drawn ahead."""
         self.rendered = 0
+        self.skipped_unread = 0
+        """Exposures not rendered ahead: ``read_between`` said no read returns them."""
+        self.misjudged = 0
+        """Frames read although ``read_between`` said no read would return them (drawn here)."""
 
-    def render_ahead(self, submit: RenderAhead | None) -> None:
-        """Hand each exposure taken from now on to ``submit`` (None: render on first read)."""
+    def render_ahead(self, submit: RenderAhead | None, read_between: ReadBetween | None = None) -> None:
+        """Hand each exposure taken from now on to ``submit`` (None: render on first read).
+
+        ``read_between(arrival_s, next_arrival_s)``: whether the reader will call ``latest_frame``
+        while a frame is the newest arrived one (the reader's schedule, for a stream read only by
+        ``latest_frame``); a frame it says no to is not submitted (nothing reads it), and is drawn
+        here should it be read after all. None: every exposure is submitted.
+        """
         self._render_ahead = submit
+        self._read_between = read_between if submit is not None else None
 
-    def expose(self, now_s: float) -> None:
-        """Called by the station after each physics step: take every exposure that is due."""
+    def _delivery(self, ahead: int) -> float | None:
+        """Arrival time of frame ``_next_index + ahead`` (None: dropped), drawn in frame order."""
+        deliveries = self._deliveries
         timing = self.timing
-        while self.next_capture_s <= now_s + 1e-12:
-            t = self.next_capture_s
-            arrival = t + self.latency_s
+        while len(deliveries) <= ahead:
+            index = self._next_index + len(deliveries)
+            arrival = self.phase_s + index * self.period_s + self.latency_s
             if timing.jitter_mean_s > 0.0 or timing.drop_probability > 0.0:
                 # Two draws per frame whatever happens, so the stream's draws never depend on drops.
                 extra, lost = self._rng.exponential(timing.jitter_mean_s or 1.0), self._rng.random()
                 arrival += extra if timing.jitter_mean_s > 0.0 else 0.0
                 if lost < timing.drop_probability:
-                    self.dropped += 1
-                    self._next_index += 1
-                    self.next_capture_s = self.phase_s + self._next_index * self.period_s
+                    deliveries.append(None)
                     continue
             arrival = max(arrival, self._last_arrival_s)
             self._last_arrival_s = arrival
-            exposure = _Exposure(self._next_index, t, arrival, self._capture())
-            if self._render_ahead is not None:
-                exposure.result = self._render_ahead(exposure.payload, exposure.seq)
-            self._pending.append(exposure)
+            deliveries.append(arrival)
+        return deliveries[ahead]
+
+    def _next_arrival(self) -> float:
+        """Arrival time of the first frame after ``_next_index`` that is not dropped."""
+        ahead = 1
+        while True:
+            arrival = self._delivery(ahead)
+            if arrival is not None:
+                return arrival
+            ahead += 1
+
+    def expose(self, now_s: float) -> None:
+        """Called by the station after each physics step: take every exposure that is due."""
+        while self.next_capture_s <= now_s + 1e-12:
+            t = self.next_capture_s
+            arrival = self._delivery(0)
+            if arrival is None:
+                self.dropped += 1
+            else:
+                exposure = _Exposure(self._next_index, t, arrival, self._capture())
+                submit = self._render_ahead
+                if submit is not None:
+                    if self._read_between is None or self._read_between(arrival, self._next_arrival()):
+                        exposure.result = submit(exposure.payload, exposure.seq)
+                    else:
+                        exposure.unread = True
+                        self.skipped_unread += 1
+                self._pending.append(exposure)
+            self._deliveries.popleft()
             self._next_index += 1
             self.next_capture_s = self.phase_s + self._next_index * self.period_s
 
@@ -289,6 +332,7 @@ class FrameStream(_Connectable):
                 else:
                     exposure.image = self._render(exposure.payload, exposure.seq)
                     exposure.image.flags.writeable = False
+                    self.misjudged += exposure.unread
                 self.rendered += 1
         return Frame(image=exposure.image, seq=exposure.seq, t_host_s=exposure.t_arrival_s)
 

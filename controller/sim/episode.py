@@ -46,7 +46,7 @@ from controller.sim.outcome import (
 from controller.sim.render_process import RenderProcess
 from controller.sim.scenario import SceneVariation, sample_scenario
 from controller.sim.seeds import Stream, episode_rng
-from controller.sim.station import STREAMS, SimStation, StationHardware
+from controller.sim.station import STREAMS, ReadGrid, SimStation, StationHardware
 from controller.sim.world import CupMode
 from controller.station_config import StationConfig
 from controller.tactile import TactileConfig, TactileProcessor
@@ -233,7 +233,10 @@ class EpisodeRunner:
         # Every frame of these streams is read from here on: with a render process, render each as
         # it is exposed.
         streams = STREAMS if cfg.render_images else ("tactile_left", "tactile_right")
-        st.render_ahead(self._renderer, streams)
+        # The cameras are read by the 30 Hz records only (``_record``, from ``t_start`` on): a frame
+        # that a newer one overtakes between two records is never read, so it is not drawn.
+        st.render_ahead(self._renderer, streams, ReadGrid(st.now_s, 1.0 / cfg.record_hz),
+                        ("front_camera", "wrist_camera"))
         try:
             yield from self._calibrated_frames(left_proc, right_proc, thresholds, wall0)
         finally:

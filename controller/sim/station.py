@@ -13,9 +13,11 @@ All device state is guarded by ``lock`` (re-entrant), so both modes are safe.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -33,6 +35,15 @@ from controller.sim.scenario import Scenario, sample_scenario
 from controller.sim.seeds import Stream, episode_rng
 from controller.sim.world import SimWorld, WorldSnapshot
 from controller.station_config import StationConfig
+
+
+@dataclass(frozen=True, slots=True)
+class ReadGrid:
+    """A reader's schedule: it reads at ``advance_to(start_s + k * period_s)``, k = 0, 1, ...
+    (the headless runner's frame records)."""
+
+    start_s: float
+    period_s: float
 
 
 class SimStation:
@@ -134,23 +145,49 @@ class SimStation:
         for device in (self.follower, self.leader, *self.streams):
             device.close()
 
-    def render_ahead(self, renderer: RenderProcess | None, streams: tuple[str, ...] = STREAMS) -> None:
+    def render_ahead(self, renderer: RenderProcess | None, streams: tuple[str, ...] = STREAMS,
+                     sampled_at: ReadGrid | None = None, sampled: tuple[str, ...] = ()) -> None:
         """Render the exposures of ``streams`` in ``renderer`` (a process of this station config)
-        as they are taken — for headless runs that read every frame; None: render on first read."""
+        as they are taken — for headless runs that read every frame; None: render on first read.
+
+        ``sampled``: those of ``streams`` read only by ``latest_frame`` on the grid ``sampled_at``;
+        their frames that no read of the grid will return (a newer one arrives first) are not
+        rendered ahead (drawn here if read after all: the same frame either way)."""
         if renderer is not None and renderer.config != self.config:
             raise ValueError("the render process was started for a different station config")
         cup_name = self.scenario.cup.name
         if renderer is not None:
             streams = tuple(n for n in streams if n in renderer.streams)
         self._renderer = renderer
+        read_between = None if sampled_at is None else self._read_between(sampled_at)
         for name in streams:
             stream: FrameStream = getattr(self, name)
             if renderer is None:
                 stream.render_ahead(None)
             else:
                 stream.render_ahead(
-                    lambda payload, seq, name=name: renderer.submit(name, cup_name, payload, seq)
+                    lambda payload, seq, name=name: renderer.submit(name, cup_name, payload, seq),
+                    read_between if name in sampled else None,
                 )
+
+    def _read_between(self, grid: ReadGrid) -> Callable[[float, float], bool]:
+        """Whether a read on ``grid`` falls at a station time ``now`` with ``arrival <= now + 1e-12
+        < next_arrival`` (``FrameStream.latest_frame``'s test), ``now`` being the time of the physics
+        step ``advance_to`` stops at for each grid time."""
+        world = self.world
+        hz, dt, start, period = world.config.physics_hz, world.dt_s, grid.start_s, grid.period_s
+
+        def read_between(arrival_s: float, next_arrival_s: float) -> bool:
+            k = max(0, math.floor((arrival_s - start) / period) - 1)
+            while True:
+                now = round((start + k * period) * hz) * dt  # advance_to's step, world.t_s
+                if now + 1e-12 >= next_arrival_s:
+                    return False
+                if now + 1e-12 >= arrival_s:
+                    return True
+                k += 1
+
+        return read_between
 
     def add_step_hook(self, hook: Callable[[], None]) -> None:
         """Run ``hook()`` after every physics step (under the lock); used by recorders of ground truth."""
