@@ -4,6 +4,7 @@ gripper, arm, kinematics) and the world's pick-and-place bookkeeping."""
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import replace
 
 import numpy as np
@@ -239,6 +240,20 @@ def test_forward_kinematics_matches_the_sdk_zero_pose_and_fast_path():
         rot, pos = K.tcp_fast(q)
         assert np.allclose(np.asarray(rot).reshape(3, 3), slow.rotation, atol=1e-12)
         assert np.allclose(pos, slow.position_m, atol=1e-12)
+
+
+def test_written_out_tcp_kinematics_are_bit_identical_to_the_link_loop():
+    # The physics uses the written-out form, the cameras the loop that also gives the origins:
+    # the same operations in the same order, so the same bits (signed zeros included).
+    rng = np.random.default_rng(11)
+    for k in range(2000):
+        q = rng.uniform(-3.2, 3.2, 6).tolist()
+        if k % 4 == 0:
+            q[int(rng.integers(6))] = [0.0, -0.0, math.pi / 2, -math.pi][k % 3]
+        origins: list[tuple[float, float, float]] = []
+        written_out, loop = K.tcp_fast(q), K.tcp_fast(q, origins)
+        assert struct.pack("12d", *written_out[0], *written_out[1]) == struct.pack("12d", *loop[0], *loop[1])
+        assert len(origins) == 6
 
 
 def test_inverse_kinematics_round_trip_with_j4_held():

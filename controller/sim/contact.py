@@ -286,12 +286,6 @@ def step_grasp(
     n_sum = left + right
 
     r_eff = pad.torsion_radius_m(force) if force > 0.0 else 0.0
-    mass = cup.mass_kg
-    ux, uz = grasp.axis()
-    # Lever from the contact (the pad centre) to the centre of mass, for the rotational inertia.
-    com_x = grasp.px + cup.com_height_m * ux
-    com_z = grasp.pz + cup.com_height_m * uz
-    inertia = cup.inertia_com_kg_m2 + mass * (com_x * com_x + com_z * com_z)
 
     cap_s = cup.mu_static * n_sum
     if grasp.sticking:
@@ -307,6 +301,12 @@ def step_grasp(
             return
         grasp.sticking = False
 
+    mass = cup.mass_kg
+    ux, uz = grasp.axis()
+    # Lever from the contact (the pad centre) to the centre of mass, for the rotational inertia.
+    com_x = grasp.px + cup.com_height_m * ux
+    com_z = grasp.pz + cup.com_height_m * uz
+    inertia = cup.inertia_com_kg_m2 + mass * (com_x * com_x + com_z * com_z)
     # Sliding: kinetic friction against the generalized slip velocity (or the load when at rest).
     cap_k = cup.mu_kinetic * n_sum
     gx, gz, gw = grasp.vx, grasp.vz, grasp.omega * r_eff

@@ -259,7 +259,8 @@ class DamageState:
     def update(self, cup: CupModel, force_n: float, dt_s: float) -> None:
         if force_n > self.max_force_n:
             self.max_force_n = force_n
-        self.damage += cup.damage_rate_per_s(force_n) * dt_s
+        if not force_n <= cup.yield_n:  # else the rate is 0: adding 0 * dt changes nothing (D >= 0)
+            self.damage += cup.damage_rate_per_s(force_n) * dt_s
         if force_n >= cup.visible_deformation_n:
             self.visible_run_s += dt_s
             if self.visible_run_s >= cup.visible_min_duration_s:

@@ -70,9 +70,123 @@ def tcp_fast(
     """TCP rotation (row-major 9-tuple) and position (m) with scalar math only.
 
     Same result as ``tcp_pose`` (tested) at a third of the cost: every Piper twist is 0 or ±π/2, so
-    each link multiplies the rotation's columns by a sparse matrix. Used by the physics at 500 Hz.
+    each link multiplies the rotation's columns by a sparse matrix. Used by the physics at 250 Hz.
     When ``origins`` is a list, the origins of links 1..6 are appended to it (for drawing).
+    Written out link by link (the same operations in the same order as ``_tcp_with_origins``'s loop,
+    so the same bits, tested; the loop's bookkeeping cost as much as its arithmetic).
     """
+    if origins is not None:
+        return _tcp_with_origins(joints_rad, origins)
+    q0, q1, q2, q3, q4, q5 = joints_rad
+    o0, o1, o2, o3, o4, o5 = DH_THETA_OFFSET_RAD
+    a0, a1, a2, a3, a4, a5 = DH_A_M
+    d0, d1, d2, d3, d4, d5 = DH_D_M
+    cos, sin = math.cos, math.sin
+    # Columns of the running rotation and the running position.
+    c0x, c0y, c0z = 1.0, 0.0, 0.0
+    c1x, c1y, c1z = 0.0, 1.0, 0.0
+    c2x, c2y, c2z = 0.0, 0.0, 1.0
+    px = py = pz = 0.0
+    th = q0 + o0
+    ct, st = cos(th), sin(th)
+    px += a0 * c0x + d0 * c2x
+    py += a0 * c0y + d0 * c2y
+    pz += a0 * c0z + d0 * c2z
+    c0x, c0y, c0z, c1x, c1y, c1z = (
+        ct * c0x + st * c1x,
+        ct * c0y + st * c1y,
+        ct * c0z + st * c1z,
+        ct * c1x - st * c0x,
+        ct * c1y - st * c0y,
+        ct * c1z - st * c0z,
+    )
+    th = q1 + o1
+    ct, st = cos(th), sin(th)
+    px += a1 * c0x + d1 * c1x
+    py += a1 * c0y + d1 * c1y
+    pz += a1 * c0z + d1 * c1z
+    c0x, c0y, c0z, c1x, c1y, c1z, c2x, c2y, c2z = (
+        ct * c0x - st * c2x,
+        ct * c0y - st * c2y,
+        ct * c0z - st * c2z,
+        -st * c0x - ct * c2x,
+        -st * c0y - ct * c2y,
+        -st * c0z - ct * c2z,
+        c1x,
+        c1y,
+        c1z,
+    )
+    th = q2 + o2
+    ct, st = cos(th), sin(th)
+    px += a2 * c0x + d2 * c2x
+    py += a2 * c0y + d2 * c2y
+    pz += a2 * c0z + d2 * c2z
+    c0x, c0y, c0z, c1x, c1y, c1z = (
+        ct * c0x + st * c1x,
+        ct * c0y + st * c1y,
+        ct * c0z + st * c1z,
+        ct * c1x - st * c0x,
+        ct * c1y - st * c0y,
+        ct * c1z - st * c0z,
+    )
+    th = q3 + o3
+    ct, st = cos(th), sin(th)
+    px += a3 * c0x - d3 * c1x
+    py += a3 * c0y - d3 * c1y
+    pz += a3 * c0z - d3 * c1z
+    c0x, c0y, c0z, c1x, c1y, c1z, c2x, c2y, c2z = (
+        ct * c0x + st * c2x,
+        ct * c0y + st * c2y,
+        ct * c0z + st * c2z,
+        ct * c2x - st * c0x,
+        ct * c2y - st * c0y,
+        ct * c2z - st * c0z,
+        -c1x,
+        -c1y,
+        -c1z,
+    )
+    th = q4 + o4
+    ct, st = cos(th), sin(th)
+    px += a4 * c0x + d4 * c1x
+    py += a4 * c0y + d4 * c1y
+    pz += a4 * c0z + d4 * c1z
+    c0x, c0y, c0z, c1x, c1y, c1z, c2x, c2y, c2z = (
+        ct * c0x - st * c2x,
+        ct * c0y - st * c2y,
+        ct * c0z - st * c2z,
+        -st * c0x - ct * c2x,
+        -st * c0y - ct * c2y,
+        -st * c0z - ct * c2z,
+        c1x,
+        c1y,
+        c1z,
+    )
+    th = q5 + o5
+    ct, st = cos(th), sin(th)
+    px += a5 * c0x - d5 * c1x
+    py += a5 * c0y - d5 * c1y
+    pz += a5 * c0z - d5 * c1z
+    c0x, c0y, c0z, c1x, c1y, c1z, c2x, c2y, c2z = (
+        ct * c0x + st * c2x,
+        ct * c0y + st * c2y,
+        ct * c0z + st * c2z,
+        ct * c2x - st * c0x,
+        ct * c2y - st * c0y,
+        ct * c2z - st * c0z,
+        -c1x,
+        -c1y,
+        -c1z,
+    )
+
+    t = TCP_OFFSET_M
+    rotation = (c0x, c1x, c2x, c0y, c1y, c2y, c0z, c1z, c2z)
+    return rotation, (px + t * c2x, py + t * c2y, pz + t * c2z)
+
+
+def _tcp_with_origins(
+    joints_rad: Sequence[float], origins: list[tuple[float, float, float]]
+) -> tuple[tuple[float, ...], tuple[float, float, float]]:
+    """``tcp_fast`` appending the origins of links 1..6 to ``origins`` (one link per loop turn)."""
     # Columns of the running rotation and the running position.
     c0x, c0y, c0z = 1.0, 0.0, 0.0
     c1x, c1y, c1z = 0.0, 1.0, 0.0
@@ -125,8 +239,7 @@ def tcp_fast(
                 -c1y,
                 -c1z,
             )
-        if origins is not None:
-            origins.append((px, py, pz))
+        origins.append((px, py, pz))
     t = TCP_OFFSET_M
     rotation = (c0x, c1x, c2x, c0y, c1y, c2y, c0z, c1z, c2z)
     return rotation, (px + t * c2x, py + t * c2y, pz + t * c2z)

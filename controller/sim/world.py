@@ -161,6 +161,11 @@ class SimWorld:
         self.pad = self.config.pad
         self.pad.validate()
         self.dt_s = 1.0 / self.config.physics_hz
+        self._arm_decimation = self.config.arm_decimation
+        self._table_shear_n_per_m = 2.0 * self.pad.shear_stiffness_n_per_m
+        """k_t of the compliant table hand-off: the two gels' shear stiffness (``_step_grasped``)."""
+        self._com_height_m = self.cup.com_height_m
+        self._probe = GraspState(0.0, 0.0, 0.0)
         self.steps = 0
         self._rng = episode_rng(seed, Stream.WORLD)
         self.arm = ArmSim(self.config.arm, initial_joints_rad)
@@ -308,12 +313,15 @@ class SimWorld:
 
     def step(self) -> None:
         dt = self.dt_s
-        k = self.config.arm_decimation
+        k = self._arm_decimation
         if self.steps % k == 0:
             if self.arm.step(dt * k):
-                self._update_tcp()
+                self._tcp_rot, self._tcp = tcp_fast(self.arm.q)  # _update_tcp
             self._update_tcp_motion(dt * k)
-        self._update_disturbance()
+        if self._disturbance_start_s is None:
+            self._disturbance_now = None  # _update_disturbance before the push is scheduled
+        else:
+            self._update_disturbance()
         self.gripper.step(dt, self._resisting, self._touches)
         mode = self.mode
         if mode is CupMode.GRASPED:
@@ -322,7 +330,12 @@ class SimWorld:
             self._step_on_table()
         elif mode is CupMode.FALLING:
             self._step_falling()
-        self.damage.update(self.cup, self.squeeze_force_n, dt)
+        grasp = self.grasp
+        if self.mode is CupMode.GRASPED and grasp is not None:  # squeeze_force_n, inlined
+            force = max(grasp.force_left_n, grasp.force_right_n)
+        else:
+            force = self._table_push_n
+        self.damage.update(self.cup, force, dt)
         self.steps += 1
 
     def _resisting_force_at(self, opening_mm: float) -> float:
@@ -375,9 +388,12 @@ class SimWorld:
             return  # the pads are nowhere near the cup (cheap test first: this runs at 500 Hz)
         rel, axis = self._pad_frame_pose()
         psi = math.atan2(axis[0], -axis[2])
-        grasp = GraspState(px=rel[0], pz=rel[2], psi=psi, psi0=psi)
-        h = grasp.grasp_height_m()
-        if not contact_valid(self.cup, self.pad, grasp):
+        # The would-be grasp, tested on one reused object (a fresh GraspState per step near the cup
+        # costs more than the test); a real one is made when the pads close on the wall.
+        probe = self._probe
+        probe.px, probe.pz, probe.psi, probe.psi0 = rel[0], rel[2], psi, psi
+        h = probe.grasp_height_m()
+        if not contact_valid(self.cup, self.pad, probe):
             return
         if abs(axis[1]) > 0.2:
             return  # the closing axis is far from horizontal: the pads do not bracket the wall
@@ -396,6 +412,7 @@ class SimWorld:
         if near_gap >= 0.0:
             return
         if w <= diameter:
+            grasp = GraspState(px=rel[0], pz=rel[2], psi=psi, psi0=psi)
             grasp.squeeze_m = diameter - w
             resume_wall(grasp, self.cup, residual_el, self.damage.irreversible)
             self.grasp = grasp
@@ -450,15 +467,16 @@ class SimWorld:
         # bottom a height z above the table (z < 0: the grasp pose pressed into it), the gels carry
         # k_t z of the downward load and the table the rest, so the weight moves between table and
         # pads over a rise of W / k_t (≈ 43 µm) instead of in one step.
-        k_t = 2.0 * self.pad.shear_stiffness_n_per_m
+        k_t = self._table_shear_n_per_m
         low_z = self._lowest_point_z()
         support = max(0.0, -fw[2] - k_t * low_z)
         touching = support > 0.0
         fw[2] += support
         f_t = _mat_t_vec(r, fw)
         ux, uz = grasp.axis()
-        com_x = grasp.px + cup.com_height_m * ux
-        com_z = grasp.pz + cup.com_height_m * uz
+        com_h = self._com_height_m
+        com_x = grasp.px + com_h * ux
+        com_z = grasp.pz + com_h * uz
         fx, fy, fz = f_t
         torque = com_x * fz - com_z * fx
         push = self._disturbance_now
@@ -490,7 +508,8 @@ class SimWorld:
         # Table: a sticking grasp pressed onto it deflects the gels (the compliant load above); a
         # sliding one is stopped by it, the gels left deflected by the kinetic friction. A tilted cup
         # is set upright against it.
-        pen = -self._lowest_point_z()
+        bottom_z = self._lowest_point_z()
+        pen = -bottom_z
         if pen > 0.0:
             v = (r[6], r[7], r[8])  # world z in the TCP frame (third row of R)
             psi_up = math.atan2(v[0], -v[2])
@@ -514,8 +533,9 @@ class SimWorld:
                 grasp.sticking = True
                 self._world_cup_pose(grasp)
             touching = True
+            bottom_z = self._lowest_point_z()
 
-        self._track_grasp(grasp, touching, gripping)
+        self._track_grasp(grasp, touching, gripping, bottom_z)
 
         if not contact_valid(cup, self.pad, grasp):
             self._start_fall()
@@ -531,9 +551,9 @@ class SimWorld:
         grasp.pz = s * px + c * pz
         grasp.psi += dpsi
 
-    def _track_grasp(self, grasp: GraspState, touching: bool, gripping: bool) -> None:
+    def _track_grasp(self, grasp: GraspState, touching: bool, gripping: bool, bottom_z: float) -> None:
+        """``bottom_z``: ``_lowest_point_z()`` now."""
         track = self.track
-        bottom_z = self._lowest_point_z()
         if gripping and not touching and bottom_z > 0.005:
             if not track.carrying:
                 track.carrying = True
