@@ -45,7 +45,8 @@ class ArmSim:
         self.qd = [0.0] * 6
         self.target = list(self.q)
         self.enabled = True
-        self._limits = tuple(zip(range(6), config.max_velocity_rad_s, config.max_accel_rad_s2, strict=True))
+        self._limits = tuple(zip(range(6), config.max_velocity_rad_s, config.max_accel_rad_s2,
+                                 (2.0 * a for a in config.max_accel_rad_s2), strict=True))
 
     def command(self, joints_rad: Sequence[float]) -> None:
         self.target = [float(v) for v in joints_rad]
@@ -64,14 +65,16 @@ class ArmSim:
         if q == target and not any(qd):
             return False
         k = self.config.gain_per_s
-        for i, vmax, amax in self._limits:
+        for i, vmax, amax, two_amax in self._limits:
             qi, vi, ti = q[i], qd[i], target[i]
             error = ti - qi
             if error == 0.0 and vi == 0.0:
                 continue
             amax_dt = amax * dt_s
-            # Decelerate in time: never demand more speed than can be braked away within the error.
-            limit = min(vmax, (2.0 * amax * abs(error)) ** 0.5)
+            # Decelerate in time: never demand more speed than can be braked away within the error
+            # (min(vmax, ·) written out, same result).
+            limit = (two_amax * abs(error)) ** 0.5
+            limit = limit if limit < vmax else vmax
             demand = k * error
             if demand > limit:
                 demand = limit

@@ -183,7 +183,10 @@ class GraspState:
         return self._axis
 
     def grasp_height_m(self) -> float:
-        ux, uz = self.axis()
+        if self.psi != self._axis_psi:  # axis(), inlined (the physics asks several times a step)
+            self._axis = (math.sin(self.psi), -math.cos(self.psi))
+            self._axis_psi = self.psi
+        ux, uz = self._axis
         return -(self.px * ux + self.pz * uz)
 
     def lateral_offset_m(self) -> float:

@@ -44,8 +44,11 @@ class CupGeometry:
 
     def diameter_at(self, height_m: float) -> float:
         """Outer diameter at ``height_m`` above the bottom (clamped to the cup)."""
-        z = min(max(height_m, 0.0), self.height_m)
-        return self.bottom_diameter_m + (self.top_diameter_m - self.bottom_diameter_m) * z / self.height_m
+        # min(max(h, 0), H) written out (same results, NaN included): the physics asks at 500 Hz.
+        z = 0.0 if height_m < 0.0 else height_m
+        height = self.height_m
+        z = height if height < z else z
+        return self.bottom_diameter_m + (self.top_diameter_m - self.bottom_diameter_m) * z / height
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,8 +144,11 @@ class CupModel:
 
     def diameter_at(self, height_m: float) -> float:
         """Outer diameter at ``height_m`` above the bottom (clamped to the cup)."""
-        z = min(max(height_m, 0.0), self.height_m)
-        return self.bottom_diameter_m + (self.top_diameter_m - self.bottom_diameter_m) * z / self.height_m
+        # min(max(h, 0), H) written out (same results, NaN included): the physics asks at 500 Hz.
+        z = 0.0 if height_m < 0.0 else height_m
+        height = self.height_m
+        z = height if height < z else z
+        return self.bottom_diameter_m + (self.top_diameter_m - self.bottom_diameter_m) * z / height
 
     @property
     def geometry(self) -> CupGeometry:

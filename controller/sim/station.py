@@ -208,9 +208,10 @@ class SimStation:
         hooks = self._step_hooks
         with self.lock:
             next_exposure = min(stream.next_capture_s for stream in streams)
+            dt = world.dt_s
             while world.steps < target:
                 world.step()
-                now = world.t_s
+                now = world.steps * dt  # world.t_s
                 if now + 1e-12 >= next_exposure:
                     for stream in streams:
                         if stream.next_capture_s <= now + 1e-12:

@@ -165,6 +165,7 @@ class SimWorld:
         self._table_shear_n_per_m = 2.0 * self.pad.shear_stiffness_n_per_m
         """k_t of the compliant table hand-off: the two gels' shear stiffness (``_step_grasped``)."""
         self._com_height_m = self.cup.com_height_m
+        self._half_bottom_m = 0.5 * self.cup.bottom_diameter_m
         self._probe = GraspState(0.0, 0.0, 0.0)
         self.steps = 0
         self._rng = episode_rng(seed, Stream.WORLD)
@@ -451,9 +452,13 @@ class SimWorld:
         self.cup_axis = _mat_vec(r, (ux, 0.0, uz))
 
     def _lowest_point_z(self) -> float:
-        uz = max(-1.0, min(1.0, self.cup_axis[2]))
-        horizontal = math.sqrt(max(0.0, 1.0 - uz * uz))
-        return self.cup_bottom[2] - 0.5 * self.cup.bottom_diameter_m * horizontal
+        # max(-1, min(1, u_z)) and max(0, ·) written out (same results, NaN included): 500 Hz.
+        uz = self.cup_axis[2]
+        uz = uz if uz < 1.0 else 1.0
+        uz = uz if uz > -1.0 else -1.0
+        horizontal = 1.0 - uz * uz
+        horizontal = math.sqrt(horizontal if horizontal > 0.0 else 0.0)
+        return self.cup_bottom[2] - self._half_bottom_m * horizontal
 
     def _step_grasped(self) -> None:
         grasp = self.grasp
