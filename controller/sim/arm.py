@@ -87,7 +87,9 @@ class ArmSim:
                 dv = -amax_dt
             vi += dv
             qi += vi * dt_s
-            if abs(ti - qi) < 1e-7 and abs(vi) < amax_dt:
+            # abs(ti - qi) < 1e-7 and abs(vi) < amax_dt, as chained comparisons (same truth, NaN
+            # included; no call): this runs for every moving joint at 250 Hz.
+            if -1e-7 < ti - qi < 1e-7 and -amax_dt < vi < amax_dt:
                 qi, vi = ti, 0.0  # settled: snap so the arm can rest exactly
             q[i], qd[i] = qi, vi
         return True
