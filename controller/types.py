@@ -59,9 +59,11 @@ class SideMetrics:
 
     @property
     def valid(self) -> bool:
-        values = (self.fn, self.contact_area, self.cop_x, self.cop_y, self.shear_x_px, self.shear_y_px,
-                  self.shear_change_px, self.t_s)
-        return self.error is None and all(math.isfinite(v) for v in values)
+        # Written out rather than all() over a generator: the loop asks twice per tick.
+        isfinite = math.isfinite
+        return (self.error is None and isfinite(self.fn) and isfinite(self.contact_area)
+                and isfinite(self.cop_x) and isfinite(self.cop_y) and isfinite(self.shear_x_px)
+                and isfinite(self.shear_y_px) and isfinite(self.shear_change_px) and isfinite(self.t_s))
 
     @classmethod
     def failed(cls, error: str, seq: int = -1, t_s: float = float("nan")) -> SideMetrics:

@@ -256,6 +256,22 @@ def test_written_out_tcp_kinematics_are_bit_identical_to_the_link_loop():
         assert len(origins) == 6
 
 
+def test_link_frames_are_the_matrices_of_the_dh_rows():
+    # Built from one flat list: bit for bit the products of the nested-row matrices.
+    rng = np.random.default_rng(12)
+    for _ in range(200):
+        q = rng.uniform(-3.2, 3.2, 6)
+        t = np.eye(4)
+        for i, frame in enumerate(K.link_frames(q)):
+            th = q[i] + K.DH_THETA_OFFSET_RAD[i]
+            alpha = K.DH_ALPHA_RAD[i]
+            ct, st, ca, sa = math.cos(th), math.sin(th), math.cos(alpha), math.sin(alpha)
+            a, d = K.DH_A_M[i], K.DH_D_M[i]
+            t = t @ np.array([[ct, -st, 0.0, a], [st * ca, ct * ca, -sa, -sa * d],
+                              [st * sa, ct * sa, ca, ca * d], [0.0, 0.0, 0.0, 1.0]])
+            assert frame.tobytes() == t.tobytes()
+
+
 def test_inverse_kinematics_round_trip_with_j4_held():
     limits = JointLimits()
     rotation = K.top_down_rotation(math.pi / 2)

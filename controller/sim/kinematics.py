@@ -51,14 +51,10 @@ def link_frames(joints_rad: Sequence[float]) -> list[np.ndarray]:
         th = joints_rad[i] + DH_THETA_OFFSET_RAD[i]
         ct, st = math.cos(th), math.sin(th)
         ca, sa, a, d = _CA[i], _SA[i], DH_A_M[i], DH_D_M[i]
-        link = np.array(
-            [
-                [ct, -st, 0.0, a],
-                [st * ca, ct * ca, -sa, -sa * d],
-                [st * sa, ct * sa, ca, ca * d],
-                [0.0, 0.0, 0.0, 1.0],
-            ]
-        )
+        # One flat list reshaped: the same C-contiguous matrix as from nested rows, built in less
+        # time (the operator's IK evaluates this a few thousand times an episode).
+        link = np.array([ct, -st, 0.0, a, st * ca, ct * ca, -sa, -sa * d,
+                         st * sa, ct * sa, ca, ca * d, 0.0, 0.0, 0.0, 1.0]).reshape(4, 4)
         t = t @ link
         frames.append(t)
     return frames
