@@ -181,6 +181,7 @@ class SceneRenderer:
         self._front = None
         self._static: np.ndarray | None = None
         self._cup_cache: tuple[tuple, np.ndarray] | None = None
+        self._ring_cache: tuple[tuple[float, float], np.ndarray] | None = None
         self._static_target: tuple[float, float] | None = None
         if mount == "front":
             rot, eye = look_at(front_eye, front_target)
@@ -273,22 +274,28 @@ class SceneRenderer:
         np.copyto(image, self._table_fill)
         grid = self._grid if near is None else self._grid_near(near, 0.25)
         ends, depth = proj.project(grid.reshape(-1, 3))
-        a, b = ends[0::2], ends[1::2]
-        da, db = depth[0::2], depth[1::2]
-        visible = (da > 0.02) & (db > 0.02)
+        visible = (depth[0::2] > 0.02) & (depth[1::2] > 0.02)
         if visible.any():
-            segments = np.stack([_pts(a[visible]), _pts(b[visible])], axis=1)
+            # Both ends of every segment to fixed point at once (the same values as end by end).
+            segments = _pts(ends).reshape(-1, 2, 2)[visible]
             cv2.polylines(image, list(segments), False, self._grid_bgr, 1, cv2.LINE_8, _SHIFT)
-        ring = np.column_stack(
-            [
-                place[0] + 0.045 * self._circle[:, 0],
-                place[1] + 0.045 * self._circle[:, 1],
-                np.zeros(len(self._circle)),
-            ]
-        )
-        uv, depth = proj.project(ring)
+        uv, depth = proj.project(self._place_ring(place))
         if depth.min() > 0.02:
             cv2.polylines(image, [_pts(uv)], True, self._marker_bgr, 2, cv2.LINE_8, _SHIFT)
+
+    def _place_ring(self, place: tuple[float, float]) -> np.ndarray:
+        """World points (20, 3) of the place marker's ring (one place per episode: kept)."""
+        cached = self._ring_cache
+        if cached is None or cached[0] != place:
+            ring = np.column_stack(
+                [
+                    place[0] + 0.045 * self._circle[:, 0],
+                    place[1] + 0.045 * self._circle[:, 1],
+                    np.zeros(len(self._circle)),
+                ]
+            )
+            cached = self._ring_cache = (place, ring)
+        return cached[1]
 
     def _static_front(self, place: tuple[float, float]) -> np.ndarray:
         if self._static is None or self._static_target != place:
