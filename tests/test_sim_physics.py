@@ -270,6 +270,13 @@ def test_link_frames_are_the_matrices_of_the_dh_rows():
             t = t @ np.array([[ct, -st, 0.0, a], [st * ca, ct * ca, -sa, -sa * d],
                               [st * sa, ct * sa, ca, ca * d], [0.0, 0.0, 0.0, 1.0]])
             assert frame.tobytes() == t.tobytes()
+        # Continued from a pose that shares the first joints (the IK's Jacobian): the same bits.
+        full = K.link_frames(q)
+        for first in range(1, 6):
+            moved = q.copy()
+            moved[first] += 1e-6
+            tail = K.link_frames(moved, first, full[first - 1])
+            assert [f.tobytes() for f in tail] == [f.tobytes() for f in K.link_frames(moved)[first:]]
 
 
 def test_inverse_kinematics_round_trip_with_j4_held():

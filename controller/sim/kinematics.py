@@ -43,11 +43,16 @@ class Pose:
     rotation: np.ndarray
 
 
-def link_frames(joints_rad: Sequence[float]) -> list[np.ndarray]:
-    """Base-frame 4x4 transforms of links 1..6 (the last one is the flange)."""
+def link_frames(joints_rad: Sequence[float], first: int = 0,
+                before: np.ndarray | None = None) -> list[np.ndarray]:
+    """Base-frame 4x4 transforms of links 1..6 (the last one is the flange).
+
+    With ``first`` > 0, only those of links ``first + 1``..6, continuing from ``before`` (link
+    ``first``'s transform for these joints, e.g. of a pose that differs from this one in later
+    joints only): the same products, so the same bits as the full chain."""
     frames: list[np.ndarray] = []
-    t = np.eye(4)
-    for i in range(6):
+    t = np.eye(4) if before is None else before
+    for i in range(first, 6):
         th = joints_rad[i] + DH_THETA_OFFSET_RAD[i]
         ct, st = math.cos(th), math.sin(th)
         ca, sa, a, d = _CA[i], _SA[i], DH_A_M[i], DH_D_M[i]
@@ -243,7 +248,10 @@ def _tcp_with_origins(
 
 def tcp_pose(joints_rad: Sequence[float]) -> Pose:
     """Pose of the pad centre (TCP) for joints j1..j6 (rad)."""
-    flange = link_frames(joints_rad)[-1]
+    return _tcp_of_flange(link_frames(joints_rad)[-1])
+
+
+def _tcp_of_flange(flange: np.ndarray) -> Pose:
     rotation = flange[:3, :3]
     position = flange[:3, 3] + rotation[:, 2] * TCP_OFFSET_M
     return Pose(position, rotation.copy())
@@ -309,7 +317,8 @@ def solve_ik(
     orientation_weight = 0.1  # metres per radian: balances mm-level position and mrad-level angle
     err_norm = math.inf
     for _ in range(max_iterations):
-        pose = tcp_pose(q)
+        frames = link_frames(q)
+        pose = _tcp_of_flange(frames[-1])
         e_p = target_p - pose.position_m
         e_r = _rotation_error(rotation, pose.rotation)
         if float(np.linalg.norm(e_p)) < tolerance_m and float(np.linalg.norm(e_r)) < tolerance_rad:
@@ -321,7 +330,8 @@ def solve_ik(
         for col, j in enumerate(_IK_JOINTS):
             dq = q.copy()
             dq[j] += h
-            p2 = tcp_pose(dq)
+            # Links before j are those of q: continue from q's chain (the same bits as from the base).
+            p2 = _tcp_of_flange(link_frames(dq, j, frames[j - 1] if j > 0 else None)[-1])
             jac[:3, col] = (p2.position_m - pose.position_m) / h
             jac[3:, col] = orientation_weight * _rotation_error(p2.rotation, pose.rotation) / h
         jjt = jac @ jac.T + (damping**2) * np.eye(6)
