@@ -4,6 +4,7 @@ gripper, arm, kinematics) and the world's pick-and-place bookkeeping."""
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import replace
 
 import numpy as np
@@ -239,6 +240,43 @@ def test_forward_kinematics_matches_the_sdk_zero_pose_and_fast_path():
         rot, pos = K.tcp_fast(q)
         assert np.allclose(np.asarray(rot).reshape(3, 3), slow.rotation, atol=1e-12)
         assert np.allclose(pos, slow.position_m, atol=1e-12)
+
+
+def test_written_out_tcp_kinematics_are_bit_identical_to_the_link_loop():
+    # The physics uses the written-out form, the cameras the loop that also gives the origins:
+    # the same operations in the same order, so the same bits (signed zeros included).
+    rng = np.random.default_rng(11)
+    for k in range(2000):
+        q = rng.uniform(-3.2, 3.2, 6).tolist()
+        if k % 4 == 0:
+            q[int(rng.integers(6))] = [0.0, -0.0, math.pi / 2, -math.pi][k % 3]
+        origins: list[tuple[float, float, float]] = []
+        written_out, loop = K.tcp_fast(q), K.tcp_fast(q, origins)
+        assert struct.pack("12d", *written_out[0], *written_out[1]) == struct.pack("12d", *loop[0], *loop[1])
+        assert len(origins) == 6
+
+
+def test_link_frames_are_the_matrices_of_the_dh_rows():
+    # Built from one flat list: bit for bit the products of the nested-row matrices.
+    rng = np.random.default_rng(12)
+    for _ in range(200):
+        q = rng.uniform(-3.2, 3.2, 6)
+        t = np.eye(4)
+        for i, frame in enumerate(K.link_frames(q)):
+            th = q[i] + K.DH_THETA_OFFSET_RAD[i]
+            alpha = K.DH_ALPHA_RAD[i]
+            ct, st, ca, sa = math.cos(th), math.sin(th), math.cos(alpha), math.sin(alpha)
+            a, d = K.DH_A_M[i], K.DH_D_M[i]
+            t = t @ np.array([[ct, -st, 0.0, a], [st * ca, ct * ca, -sa, -sa * d],
+                              [st * sa, ct * sa, ca, ca * d], [0.0, 0.0, 0.0, 1.0]])
+            assert frame.tobytes() == t.tobytes()
+        # Continued from a pose that shares the first joints (the IK's Jacobian): the same bits.
+        full = K.link_frames(q)
+        for first in range(1, 6):
+            moved = q.copy()
+            moved[first] += 1e-6
+            tail = K.link_frames(moved, first, full[first - 1])
+            assert [f.tobytes() for f in tail] == [f.tobytes() for f in K.link_frames(moved)[first:]]
 
 
 def test_inverse_kinematics_round_trip_with_j4_held():

@@ -44,8 +44,11 @@ class CupGeometry:
 
     def diameter_at(self, height_m: float) -> float:
         """Outer diameter at ``height_m`` above the bottom (clamped to the cup)."""
-        z = min(max(height_m, 0.0), self.height_m)
-        return self.bottom_diameter_m + (self.top_diameter_m - self.bottom_diameter_m) * z / self.height_m
+        # min(max(h, 0), H) written out (same results, NaN included): the physics asks at 500 Hz.
+        z = 0.0 if height_m < 0.0 else height_m
+        height = self.height_m
+        z = height if height < z else z
+        return self.bottom_diameter_m + (self.top_diameter_m - self.bottom_diameter_m) * z / height
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,8 +144,11 @@ class CupModel:
 
     def diameter_at(self, height_m: float) -> float:
         """Outer diameter at ``height_m`` above the bottom (clamped to the cup)."""
-        z = min(max(height_m, 0.0), self.height_m)
-        return self.bottom_diameter_m + (self.top_diameter_m - self.bottom_diameter_m) * z / self.height_m
+        # min(max(h, 0), H) written out (same results, NaN included): the physics asks at 500 Hz.
+        z = 0.0 if height_m < 0.0 else height_m
+        height = self.height_m
+        z = height if height < z else z
+        return self.bottom_diameter_m + (self.top_diameter_m - self.bottom_diameter_m) * z / height
 
     @property
     def geometry(self) -> CupGeometry:
@@ -259,7 +265,8 @@ class DamageState:
     def update(self, cup: CupModel, force_n: float, dt_s: float) -> None:
         if force_n > self.max_force_n:
             self.max_force_n = force_n
-        self.damage += cup.damage_rate_per_s(force_n) * dt_s
+        if not force_n <= cup.yield_n:  # else the rate is 0: adding 0 * dt changes nothing (D >= 0)
+            self.damage += cup.damage_rate_per_s(force_n) * dt_s
         if force_n >= cup.visible_deformation_n:
             self.visible_run_s += dt_s
             if self.visible_run_s >= cup.visible_min_duration_s:
