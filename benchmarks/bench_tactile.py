@@ -70,6 +70,13 @@ unchanged on the moving sequence (0.030 / 0.024 px); the shear-range table: at 4
 before #19 2.19 px). acceptance_sim.py --episodes 20: every figure identical. Fewer points (24, 20)
 would pass 8x (7.6-8.2x in one interleaved run) at a 30-45 % larger shear error, and 28 points raised
 a false slip alarm on the slipping sequence: the point count is not tuned to the target.
+2026-12-18 04:00 (3 s per row, machine reference 22-26 ms, nothing else running), after a float32
+high-pass kernel and leaner LK point arithmetic (every result identical; ~2 % in a block A/B):
+sequential 320x240 Farneback 7.3x the deployed (6.1x and 7.0x in two runs earlier that day), 640x480
+13.0x. Tried and not kept: LK from level 0 (falling back to one pyramid level only when a point's
+change exceeds 1-2 px) loses one of the three stick-slip jumps at 4x the shear, with no measurable
+gain; a half-resolution high-pass blur (pyrDown, blur, pyrUp) saves ~22 us per sensor but changes
+the flow input by up to 4 grey levels.
 
     python benchmarks/bench_tactile.py --seconds 3 --cv-threads 1 [--json out.json]
 """
