@@ -469,7 +469,10 @@ class Experiment:
         if any(_changed_keys(self._recorded_settings(self._eval_dataset(*cell)), self._cell_settings(*cell))
                for cell in self._cells()):
             return False
-        return all(self._episodes(n) >= self.plan.evaluate.trials for n in rec.get("datasets", []))
+        # Every cell of today's plan, not only those the record lists: a plan that gained a
+        # condition, a gripper mode, a variant or a seed must evaluate the new cells.
+        names = [self._eval_dataset(*cell) for cell in self._cells()]
+        return all(self._episodes(n) >= self.plan.evaluate.trials for n in names)
 
     # 6. report
     def step_report(self) -> dict[str, Any]:

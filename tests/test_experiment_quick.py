@@ -136,3 +136,20 @@ def test_trials_last_a_stated_multiple_of_the_longest_demonstration(run: tuple[P
     text = html.unescape((out / "report.html").read_text(encoding="utf-8"))
     assert "Evaluation settings" in text
     assert '"trial_duration_s": 12.0' in text and '"trial_duration_rule": "plan"' in text
+
+
+def test_a_plan_with_more_cells_evaluates_them(run: tuple[Path, str]) -> None:
+    """The evaluate step counts as done only when every cell of the plan is: a plan that adds a
+    condition to a finished run evaluates the new cells (it was taken as done, and the report then
+    failed on the missing datasets)."""
+    import dataclasses
+
+    from experiment.plan import Condition
+
+    out, _ = run
+    plan = quick_plan()
+    record = json.loads((out / "steps" / "evaluate.json").read_text())
+    assert Experiment(plan, out, stream=io.StringIO()).valid_evaluate(record)
+    more = dataclasses.replace(plan, evaluate=dataclasses.replace(
+        plan.evaluate, conditions=(*plan.evaluate.conditions, Condition.OOD)))
+    assert not Experiment(more, out, stream=io.StringIO()).valid_evaluate(record)
