@@ -174,13 +174,12 @@ class SimStation:
         """Whether a read on ``grid`` falls at a station time ``now`` with ``arrival <= now + 1e-12
         < next_arrival`` (``FrameStream.latest_frame``'s test), ``now`` being the time of the physics
         step ``advance_to`` stops at for each grid time."""
-        world = self.world
-        hz, dt, start, period = world.config.physics_hz, world.dt_s, grid.start_s, grid.period_s
+        dt, start, period = self.world.dt_s, grid.start_s, grid.period_s
 
         def read_between(arrival_s: float, next_arrival_s: float) -> bool:
             k = max(0, math.floor((arrival_s - start) / period) - 1)
             while True:
-                now = round((start + k * period) * hz) * dt  # advance_to's step, world.t_s
+                now = self._physics_step_at(start + k * period) * dt  # world.t_s there
                 if now + 1e-12 >= next_arrival_s:
                     return False
                 if now + 1e-12 >= arrival_s:
@@ -200,10 +199,14 @@ class SimStation:
             self._snapshot_step = self.world.steps
         return self._snapshot
 
+    def _physics_step_at(self, t_s: float) -> int:
+        """The physics step ``advance_to(t_s)`` stops at."""
+        return round(t_s * self.world.config.physics_hz)
+
     def advance_to(self, t_s: float) -> None:
         """Step the world to ``t_s``, taking every exposure that falls due on the way."""
         world = self.world
-        target = round(t_s * world.config.physics_hz)
+        target = self._physics_step_at(t_s)
         streams = self.streams
         hooks = self._step_hooks
         with self.lock:
